@@ -1,0 +1,1 @@
+"""One module per ``rnfc-cosim`` sub-command (see :mod:`cosim.cli`)."""

@@ -1,0 +1,92 @@
+"""The one small error hierarchy of the co-simulation package.
+
+Configuration problems subclass :class:`ValueError`, so callers that only
+know the standard library can still catch them.  Run-time failures carry
+the instance name and the simulation time; failed FMI calls also carry the
+FMI function and the status it returned.
+"""
+from __future__ import annotations
+
+
+class CosimError(Exception):
+    """Base class of every error raised by :mod:`cosim`."""
+
+
+class ConfigError(CosimError, ValueError):
+    """A configuration (file, key, value) breaks a rule.  Nothing was run.
+
+    Parameters
+    ----------
+    message : str
+        What is wrong and which rule it breaks.
+    source : str, optional
+        The file (or other origin) the configuration came from.
+    key : str, optional
+        The key or dotted path inside that source, e.g. ``connection[2].to``.
+    """
+
+    def __init__(self, message: str, *, source: str | None = None, key: str | None = None):
+        self.source = source
+        self.key = key
+        where = ": ".join(part for part in (source, key) if part)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class UsageError(CosimError, ValueError):
+    """A command-line argument is malformed (exit status 2)."""
+
+
+class SimulationError(CosimError):
+    """A run failed after it started.
+
+    Parameters
+    ----------
+    message : str
+        What happened.
+    instance : str, optional
+        The instance that failed.
+    time : float, optional
+        The simulation time (s) at which it failed.
+    log : sequence of str, optional
+        The messages the instance logged, most recent last.
+    """
+
+    def __init__(self, message: str, *, instance: str | None = None,
+                 time: float | None = None, log: tuple[str, ...] | list[str] = ()):
+        self.instance = instance
+        self.time = time
+        self.log = tuple(log)
+        parts = []
+        if instance is not None:
+            parts.append(f"instance '{instance}'")
+        if time is not None:
+            parts.append(f"t = {time:.9g} s")
+        head = ", ".join(parts)
+        text = f"{head}: {message}" if head else message
+        if self.log:
+            text += "\n  FMU log:\n" + "\n".join(f"    {line}" for line in self.log)
+        super().__init__(text)
+
+
+class FMICallError(SimulationError):
+    """An FMI function returned error, fatal or discard.
+
+    Parameters
+    ----------
+    function : str
+        The FMI function, e.g. ``fmi2DoStep``.
+    status : str
+        The status it returned: ``discard``, ``error`` or ``fatal``.
+    """
+
+    def __init__(self, message: str, *, function: str, status: str,
+                 instance: str | None = None, time: float | None = None,
+                 log: tuple[str, ...] | list[str] = ()):
+        self.function = function
+        self.status = status
+        super().__init__(f"{function} returned {status}: {message}",
+                         instance=instance, time=time, log=log)
+
+
+class ValidationFailure(CosimError):
+    """A result trace does not match its reference (exit status 1)."""
