@@ -1,0 +1,366 @@
+"""Monolithic closed-loop reference simulations of the RNFC and the pendulum (no FMI).
+
+Two independent paths that the co-simulation is validated against:
+
+* :func:`simulate_sampled` couples the plant stepper and the controller in
+  process with exactly the sample-and-hold scheme that a co-simulation at
+  communication step ``h`` uses (Jacobi or Gauss-Seidel, per-instance step
+  multiples).  A co-simulation of the two FMUs must match it to rounding
+  error.
+* :func:`simulate_continuous` evaluates the controller inside the ODE
+  right-hand side and integrates plant state, adaptive parameters and the
+  error integrals jointly with ``solve_ivp`` at tight tolerance: the limit
+  that the sampled loop approaches as ``h -> 0``.
+
+The exchange rules are those of the project's co-simulation master:
+
+* base step ``h``; instance ``i`` steps at base steps ``k`` with
+  ``k % M_i == 0``, from ``t_k = t0 + k h``, over ``M_i h``;
+* Jacobi: every instance that steps reads the exchange buffer, all step,
+  and an instance publishes its outputs when its macro step ends;
+* Gauss-Seidel: in order, each instance reads the buffer, steps and
+  publishes at once;
+* the buffer starts from the outputs after initialisation: the plant's
+  initial state and the controller's preview ``control(t0, x0)``;
+* a sample is recorded at ``t0`` and after every ``record_every`` base
+  steps, labelled with the time after the step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from .pendulum import PendulumModel, PendulumParameters, PendulumStepper, StepperSettings
+from .reference import ReferenceTrajectory
+from .rnfc import RNFCController, RNFCParameters
+
+#: the paper's initial state x(0) = [q1, dq1, q2, dq2] (section 6)
+PAPER_INITIAL_STATE = (0.2, 0.0, 0.2, 0.0)
+
+COUPLINGS = ("jacobi", "gauss-seidel")
+INSTANCES = ("controller", "plant")
+
+
+@dataclass(frozen=True)
+class ClosedLoopSetup:
+    """Everything that defines one closed-loop experiment.
+
+    Parameters
+    ----------
+    plant : PendulumParameters
+        Plant parameters (masses, length, gravity, disturbance switch).
+    controller : RNFCParameters
+        Controller design parameters.
+    reference : ReferenceTrajectory
+        Target trajectories ``yd(t)``.
+    initial_state : tuple of 4 float
+        ``x(t0) = [q1, dq1, q2, dq2]`` in rad and rad/s.
+    stepper : StepperSettings
+        Plant integration settings used inside each communication step.
+    """
+
+    plant: PendulumParameters = field(default_factory=PendulumParameters)
+    controller: RNFCParameters = field(default_factory=RNFCParameters)
+    reference: ReferenceTrajectory = field(default_factory=ReferenceTrajectory.paper)
+    initial_state: tuple[float, float, float, float] = PAPER_INITIAL_STATE
+    stepper: StepperSettings = field(default_factory=StepperSettings)
+
+    def __post_init__(self):
+        if len(self.initial_state) != 4 or not all(math.isfinite(v) for v in self.initial_state):
+            raise ValueError("initial_state: must be 4 finite values [q1, dq1, q2, dq2]")
+
+
+@dataclass(frozen=True)
+class SamplingScheme:
+    """How plant and controller exchange values, as a co-simulation master would.
+
+    Parameters
+    ----------
+    step_size : float
+        Base communication step ``h`` (s), > 0.
+    stop_time : float
+        End time (s); ``stop_time - start_time`` must be a whole number of base steps.
+    start_time : float
+        Start time ``t0`` (s).
+    coupling : {"gauss-seidel", "jacobi"}
+        Exchange scheme.
+    order : tuple of str
+        Gauss-Seidel order of ``"controller"`` and ``"plant"``.
+    controller_multiple, plant_multiple : int
+        Each instance's step as a multiple of ``h`` (multi-rate), >= 1.
+    record_every : int
+        Record a sample every this many base steps (the output interval / h), >= 1.
+    """
+
+    step_size: float = 5e-4
+    stop_time: float = 20.0
+    start_time: float = 0.0
+    coupling: str = "gauss-seidel"
+    order: tuple[str, str] = ("controller", "plant")
+    controller_multiple: int = 1
+    plant_multiple: int = 1
+    record_every: int = 1
+
+    def __post_init__(self):
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
+            raise ValueError(f"step_size: must be a finite positive time, got {self.step_size!r}")
+        if not (math.isfinite(self.stop_time) and self.stop_time > self.start_time):
+            raise ValueError(f"stop_time: must be after start_time={self.start_time!r}, got {self.stop_time!r}")
+        if self.coupling not in COUPLINGS:
+            raise ValueError(f"coupling: must be one of {COUPLINGS}, got {self.coupling!r}")
+        if sorted(self.order) != sorted(INSTANCES):
+            raise ValueError(f"order: must name 'controller' and 'plant' once each, got {self.order!r}")
+        for name in ("controller_multiple", "plant_multiple", "record_every"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+        steps = (self.stop_time - self.start_time) / self.step_size
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+            raise ValueError(
+                f"stop_time: stop_time - start_time = {self.stop_time - self.start_time!r} s "
+                f"is not a whole number of steps of {self.step_size!r} s")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of base communication steps."""
+        return int(round((self.stop_time - self.start_time) / self.step_size))
+
+
+@dataclass
+class ClosedLoopTrace:
+    """A recorded closed-loop run.  Arrays have one row per recorded sample.
+
+    Attributes
+    ----------
+    time : ndarray, shape (K,)
+        Sample times (s), labelled with the time after the step.
+    state : ndarray, shape (K, 4)
+        Plant outputs ``[q1, dq1, q2, dq2]`` (rad, rad/s).
+    energy : ndarray, shape (K,)
+        Plant total energy (J).
+    control : ndarray, shape (K, 2)
+        Controller outputs ``u`` (N).
+    reference : ndarray, shape (K, 2)
+        Controller outputs ``qd`` (rad).
+    error : ndarray, shape (K, 2)
+        Controller outputs ``e = qd - q`` (rad) at the controller's sample.
+    ise : ndarray, shape (K, 2)
+        Running integrals of ``e_i^2 dt`` (rad^2 s).
+    robust_term : ndarray, shape (K, 2)
+        ``u_r`` of (25).
+    completed : bool
+        False when the run stopped early (``message`` says why).
+    """
+
+    time: np.ndarray
+    state: np.ndarray
+    energy: np.ndarray
+    control: np.ndarray
+    reference: np.ndarray
+    error: np.ndarray
+    ise: np.ndarray
+    robust_term: np.ndarray
+    completed: bool = True
+    message: str = ""
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The trace as ``instance.variable`` columns named like the FMUs' variables."""
+        cols = {"time": self.time}
+        for j, name in enumerate(("q1", "dq1", "q2", "dq2")):
+            cols[f"plant.{name}"] = self.state[:, j]
+        cols["plant.energy"] = self.energy
+        for i in range(2):
+            cols[f"controller.u{i + 1}"] = self.control[:, i]
+            cols[f"controller.qd{i + 1}"] = self.reference[:, i]
+            cols[f"controller.e{i + 1}"] = self.error[:, i]
+            cols[f"controller.ise{i + 1}"] = self.ise[:, i]
+            cols[f"controller.ur{i + 1}"] = self.robust_term[:, i]
+        return cols
+
+
+class _Recorder:
+    """Preallocated sample storage for :func:`simulate_sampled`."""
+
+    def __init__(self, n_samples: int):
+        self.n = 0
+        self.time = np.empty(n_samples)
+        self.state = np.empty((n_samples, 4))
+        self.energy = np.empty(n_samples)
+        self.control = np.empty((n_samples, 2))
+        self.reference = np.empty((n_samples, 2))
+        self.error = np.empty((n_samples, 2))
+        self.ise = np.empty((n_samples, 2))
+        self.robust_term = np.empty((n_samples, 2))
+
+    def record(self, t, x, energy, ctrl):
+        n = self.n
+        self.time[n] = t
+        self.state[n] = x
+        self.energy[n] = energy
+        self.control[n] = ctrl.u
+        self.reference[n] = ctrl.yd
+        self.error[n] = ctrl.error[0::2]
+        self.ise[n] = ctrl.ise
+        self.robust_term[n] = ctrl.robust_term
+        self.n = n + 1
+
+    def trace(self, completed=True, message=""):
+        n = self.n
+        return ClosedLoopTrace(self.time[:n], self.state[:n], self.energy[:n], self.control[:n],
+                               self.reference[:n], self.error[:n], self.ise[:n],
+                               self.robust_term[:n], completed, message)
+
+
+@dataclass(frozen=True)
+class _ControllerOutputs:
+    """What the controller instance presents on its outputs between steps."""
+
+    u: np.ndarray
+    yd: np.ndarray
+    error: np.ndarray
+    robust_term: np.ndarray
+    ise: np.ndarray
+
+
+def _outputs(out, ise) -> _ControllerOutputs:
+    return _ControllerOutputs(out.u.copy(), out.yd.copy(), out.error.copy(),
+                              out.robust_term.copy(), np.array(ise, dtype=float))
+
+
+def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: SamplingScheme = SamplingScheme(),
+                     *, divergence_limit: float = 10.0) -> ClosedLoopTrace:
+    """Run the closed loop with the sample-and-hold exchange of a co-simulation.
+
+    Parameters
+    ----------
+    setup : ClosedLoopSetup
+        Plant, controller, reference and initial state.
+    scheme : SamplingScheme
+        Communication step, coupling, step multiples and recording.
+    divergence_limit : float
+        Stop (``completed=False``) when ``|q1|`` or ``|q2|`` exceeds this (rad).
+
+    Returns
+    -------
+    ClosedLoopTrace
+    """
+    model = PendulumModel(setup.plant)
+    t0, h = scheme.start_time, scheme.step_size
+    plant = PendulumStepper(model, np.asarray(setup.initial_state, float), t0=t0, settings=setup.stepper)
+    controller = RNFCController(setup.controller, reference=setup.reference)
+    m_ctrl, m_plant = scheme.controller_multiple, scheme.plant_multiple
+    gauss_seidel = scheme.coupling == "gauss-seidel"
+    controller_first = scheme.order[0] == "controller"
+
+    # what each instance presents on its outputs, and what the buffer passes on
+    plant_outputs = plant.x
+    ctrl_outputs = _outputs(controller.control(t0, plant_outputs), np.zeros(2))
+    buffered_x, buffered_u = plant_outputs, ctrl_outputs.u
+
+    n_steps = scheme.n_steps
+    recorder = _Recorder(n_steps // scheme.record_every + 1)
+    recorder.record(t0, plant_outputs, model.energy(plant_outputs), ctrl_outputs)
+
+    def step_controller(t, x_in):
+        out = controller.step(t, m_ctrl * h, x_in)
+        return _outputs(out, controller.ise)
+
+    def step_plant(t, u_in):
+        plant.step(u_in, m_plant * h, t=t)
+        return plant.x
+
+    for k in range(n_steps):
+        t = t0 + k * h
+        ctrl_steps, plant_steps = k % m_ctrl == 0, k % m_plant == 0
+        try:
+            if gauss_seidel:
+                for first in (controller_first, not controller_first):
+                    if first and ctrl_steps:
+                        ctrl_outputs = step_controller(t, buffered_x)
+                        buffered_u = ctrl_outputs.u
+                    elif not first and plant_steps:
+                        plant_outputs = step_plant(t, buffered_u)
+                        buffered_x = plant_outputs
+            else:
+                x_in, u_in = buffered_x, buffered_u
+                if ctrl_steps:
+                    ctrl_outputs = step_controller(t, x_in)
+                if plant_steps:
+                    plant_outputs = step_plant(t, u_in)
+                if (k + 1) % m_ctrl == 0:
+                    buffered_u = ctrl_outputs.u
+                if (k + 1) % m_plant == 0:
+                    buffered_x = plant_outputs
+        except (FloatingPointError, ValueError) as exc:
+            return recorder.trace(False, f"t = {t:.9g} s: {exc}")
+        if (k + 1) % scheme.record_every == 0:
+            recorder.record(t0 + (k + 1) * h, plant_outputs, model.energy(plant_outputs), ctrl_outputs)
+        if abs(plant_outputs[0]) > divergence_limit or abs(plant_outputs[2]) > divergence_limit:
+            return recorder.trace(False, f"t = {t0 + (k + 1) * h:.9g} s: |q| exceeded "
+                                         f"divergence_limit = {divergence_limit} rad")
+    return recorder.trace()
+
+
+def simulate_continuous(setup: ClosedLoopSetup = ClosedLoopSetup(), *, stop_time: float = 20.0,
+                        start_time: float = 0.0, sample_interval: float = 5e-3,
+                        rtol: float = 1e-8, atol: float = 1e-10,
+                        method: str = "DOP853") -> ClosedLoopTrace:
+    """Integrate plant, adaptive parameters and error integrals jointly (no sampling).
+
+    The controller is evaluated inside the right-hand side, so its command is
+    continuous in time; this is the limit of :func:`simulate_sampled` as the
+    communication step tends to zero.  The parameter projection acts as the
+    continuous projection operator: a rate that would leave the bounded set
+    of (21)-(23) at its boundary is set to zero (see
+    :meth:`RNFCController.parameter_rates`).
+
+    Parameters
+    ----------
+    setup : ClosedLoopSetup
+        Plant, controller, reference and initial state.
+    stop_time, start_time : float
+        Time span (s).
+    sample_interval : float
+        Spacing of the returned samples (s).
+    rtol, atol : float
+        ``solve_ivp`` tolerances.
+    method : str
+        ``solve_ivp`` method; an explicit one, since the state has thousands
+        of adaptive parameters and an implicit method would need their Jacobian.
+
+    Returns
+    -------
+    ClosedLoopTrace
+        Samples at ``start_time + j * sample_interval``; ``control``,
+        ``error`` and ``robust_term`` are the controller's values at those instants.
+    """
+    model = PendulumModel(setup.plant)
+    controller = RNFCController(setup.controller, reference=setup.reference)
+    layout = controller.parameter_layout()
+    n_param = layout.size
+    z0 = np.concatenate([np.asarray(setup.initial_state, float), controller.pack_parameters(), np.zeros(2)])
+    dz = np.empty_like(z0)
+
+    def rhs(t, z):
+        x = z[:4]
+        controller.unpack_parameters(z[4:4 + n_param])
+        out = controller.control(t, x)
+        dz[:4] = model.rhs(t, x, out.u)
+        dz[4:4 + n_param] = controller.parameter_rates(out, x)
+        dz[4 + n_param:] = out.error[0::2] ** 2
+        return dz.copy()
+
+    n_samples = int(math.floor((stop_time - start_time) / sample_interval + 1e-9)) + 1
+    t_eval = start_time + sample_interval * np.arange(n_samples)
+    sol = solve_ivp(rhs, (start_time, t_eval[-1]), z0, method=method, t_eval=t_eval,
+                    rtol=rtol, atol=atol)
+    recorder = _Recorder(sol.t.size)
+    for j, t in enumerate(sol.t):
+        z = sol.y[:, j]
+        controller.unpack_parameters(z[4:4 + n_param])
+        out = controller.control(t, z[:4])
+        recorder.record(t, z[:4], model.energy(z[:4]), _outputs(out, z[4 + n_param:]))
+    return recorder.trace(sol.success, "" if sol.success else sol.message)
