@@ -1,0 +1,772 @@
+"""The two-dimensional inverted pendulum of Lin & Chen, section 6.
+
+The model is the corrected reading of the scanned equations (NOTES.md section 1)::
+
+    H(q) qdd + C(q, qd) + Z(q) = N(q) u + d(qd, t)
+
+with the state ordered ``x = [q1, dq1, q2, dq2]`` (the paper's ``[y1, y1', y2, y2']``).
+
+Two implementations of the right-hand side exist on purpose:
+
+- the public methods (`PendulumModel.inertia`, `coriolis`, ..., `rhs`) build the numpy
+  matrices of the paper and solve with `numpy.linalg.solve`; they are the readable
+  reference, used by tests and by anything that wants H, C, Z, N themselves;
+- `PendulumModel.scalar_rhs` is the same model in plain `math` scalar arithmetic with an
+  explicit 2x2 solve. A 2x2 numpy call costs microseconds in overhead alone, and the plant
+  takes some 160,000 right-hand-side evaluations per 20 s run, so `PendulumStepper` uses
+  this fast path. A test checks that both agree to rounding error.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+__all__ = [
+    "STATE_NAMES",
+    "PendulumParameters",
+    "PendulumModel",
+    "StepperSettings",
+    "PendulumStepper",
+]
+
+STATE_NAMES = ("q1", "dq1", "q2", "dq2")
+"""Names of the state components, in state-vector order."""
+
+_STEPPER_METHODS = ("rk4", "adaptive")
+_ADAPTIVE_METHODS = ("RK45", "DOP853")
+_STATUSES = ("running", "failed")
+
+
+def _check_finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PendulumParameters:
+    """Physical parameters of the pendulum and its disturbance.
+
+    Parameters
+    ----------
+    m0 : float
+        Mass of the carriage [kg], > 0.
+    m1 : float
+        Mass of the pendulum [kg], > 0.
+    l : float
+        Half-length of the pendulum [m], > 0.
+    g : float
+        Gravitational acceleration [m/s^2], >= 0.
+    disturbance : bool
+        Whether the friction/disturbance term d(qd, t) of section 6 acts.
+    disturbance_scale : float
+        Factor [-] applied to d(qd, t) (any finite value; 0 switches it off too).
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter and the rule it breaks.
+    """
+
+    m0: float = 1.0
+    m1: float = 0.5
+    l: float = 0.5
+    g: float = 9.81
+    disturbance: bool = True
+    disturbance_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("m0", "m1", "l", "g", "disturbance_scale"):
+            _check_finite(name, float(getattr(self, name)))
+        for name in ("m0", "m1", "l"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.g >= 0.0:
+            raise ValueError(f"g must be >= 0, got {self.g!r}")
+
+
+class PendulumModel:
+    """Dynamics of the 2-D inverted pendulum (section 6, NOTES.md section 1).
+
+    Parameters
+    ----------
+    params : PendulumParameters
+        Masses, length, gravity and disturbance settings.
+
+    Attributes
+    ----------
+    params : PendulumParameters
+    scalar_rhs : callable
+        Fast path ``scalar_rhs(t, q1, dq1, q2, dq2, u1, u2) -> (dq1, ddq1, dq2, ddq2)``
+        on Python floats (SI units: s, rad, rad/s, N). Same model as `rhs`.
+
+    Notes
+    -----
+    With ``c_i = cos q_i``, ``s_i = sin q_i``, ``a = m1^2 l^2 / (m0 + m1)`` and
+    ``b = m1 l^2``, H, C, Z and N are those printed in NOTES.md section 1; C2 has the
+    three velocity products (the scan's duplicated line is dropped).
+    """
+
+    def __init__(self, params: PendulumParameters = PendulumParameters()) -> None:
+        if not isinstance(params, PendulumParameters):
+            raise ValueError(
+                f"params must be a PendulumParameters, got {type(params).__name__}"
+            )
+        self.params = params
+        self._a = params.m1**2 * params.l**2 / (params.m0 + params.m1)
+        self._b = params.m1 * params.l**2
+        self._gravity_gain = params.m1 * params.g * params.l
+        self._input_gain = params.m1 * params.l / (params.m0 + params.m1)
+        self._disturbance_gain = (
+            params.disturbance_scale if params.disturbance else 0.0
+        )
+        self.scalar_rhs = _make_scalar_rhs(
+            a=self._a,
+            b=self._b,
+            gravity_gain=self._gravity_gain,
+            input_gain=self._input_gain,
+            disturbance_gain=self._disturbance_gain,
+        )
+
+    def __repr__(self) -> str:
+        return f"PendulumModel({self.params!r})"
+
+    # -- matrices of the paper ---------------------------------------------------------
+
+    def inertia(self, q) -> np.ndarray:
+        """Inertia matrix H(q).
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles (q1, q2) [rad].
+
+        Returns
+        -------
+        H : ndarray, shape (2, 2)
+            Symmetric positive definite [kg m^2].
+        """
+        c1, s1, c2, s2 = _trig(q)
+        a, b = self._a, self._b
+        h11 = b * (1.0 / 3.0 + c2**2 + s1**2 * s2**2) - a * (c1**2 * c2**2 + s1**2 * s2**2)
+        h12 = (2.0 * a - b) * c1 * s1 * c2 * s2
+        h22 = b * (1.0 / 3.0 + s2**2 + c1**2 * c2**2) - a * (s1**2 * s2**2 + c1**2 * c2**2)
+        return np.array([[h11, h12], [h12, h22]])
+
+    def inertia_derivative(self, q) -> np.ndarray:
+        """Partial derivatives of H with respect to q, analytically.
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles (q1, q2) [rad].
+
+        Returns
+        -------
+        dH : ndarray, shape (2, 2, 2)
+            ``dH[i, j, k] = dH_ij / dq_k`` [kg m^2 / rad].
+        """
+        c1, s1, c2, s2 = _trig(q)
+        a, b = self._a, self._b
+        dh = np.empty((2, 2, 2))
+        dh[0, 0, 0] = 2.0 * s1 * c1 * ((b - a) * s2**2 + a * c2**2)
+        dh[0, 0, 1] = 2.0 * s2 * c2 * ((a - b) * c1**2 - a * s1**2)
+        dh[0, 1, 0] = dh[1, 0, 0] = (2.0 * a - b) * (c1**2 - s1**2) * c2 * s2
+        dh[0, 1, 1] = dh[1, 0, 1] = (2.0 * a - b) * c1 * s1 * (c2**2 - s2**2)
+        dh[1, 1, 0] = 2.0 * s1 * c1 * ((a - b) * c2**2 - a * s2**2)
+        dh[1, 1, 1] = 2.0 * s2 * c2 * ((b - a) * s1**2 + a * c1**2)
+        return dh
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        """Coriolis and centrifugal vector C(q, qd), as printed (NOTES.md section 1).
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles [rad].
+        qd : array_like, shape (2,)
+            Angular velocities [rad/s].
+
+        Returns
+        -------
+        C : ndarray, shape (2,)
+            Generalised forces [N m].
+        """
+        c1, s1, c2, s2 = _trig(q)
+        dq1, dq2 = float(qd[0]), float(qd[1])
+        a, b = self._a, self._b
+        speed2 = dq1 * dq1 + dq2 * dq2
+        cross = 2.0 * dq1 * dq2
+        c_1 = (
+            a * speed2 * c1 * s1 * (c2**2 - s2**2)
+            + a * cross * (c1**2 - s1**2) * c2 * s2
+            + b * speed2 * c1 * s1 * s2**2
+            - b * cross * c1**2 * c2 * s2
+        )
+        c_2 = (
+            a * speed2 * (c1**2 - s1**2) * c2 * s2
+            + a * cross * c1 * s1 * (c2**2 - s2**2)
+            + b * speed2 * s1**2 * c2 * s2
+            - b * cross * c1 * s1 * c2**2
+        )
+        return np.array([c_1, c_2])
+
+    def christoffel(self, q) -> np.ndarray:
+        """Christoffel symbols of the first kind of H.
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles [rad].
+
+        Returns
+        -------
+        Gamma : ndarray, shape (2, 2, 2)
+            ``Gamma[i, j, k] = (dH_ij/dq_k + dH_ik/dq_j - dH_jk/dq_i) / 2``, so that
+            ``C_i = sum_jk Gamma[i, j, k] qd_j qd_k``.
+        """
+        dh = self.inertia_derivative(q)
+        # dH[i, k, j] and dH[j, k, i] as arrays indexed [i, j, k]
+        return 0.5 * (dh + dh.transpose(0, 2, 1) - dh.transpose(2, 0, 1))
+
+    def coriolis_matrix(self, q, qd) -> np.ndarray:
+        """Coriolis matrix C_bar(q, qd) with C = C_bar qd and dH/dt - 2 C_bar skew.
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles [rad].
+        qd : array_like, shape (2,)
+            Angular velocities [rad/s].
+
+        Returns
+        -------
+        C_bar : ndarray, shape (2, 2)
+            ``C_bar[i, j] = sum_k Gamma[i, j, k] qd_k`` [kg m^2 / s].
+        """
+        return self.christoffel(q) @ np.asarray(qd, dtype=float)
+
+    def gravity(self, q) -> np.ndarray:
+        """Gravity vector Z(q) = dV/dq with V = m1 g l c1 c2.
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles [rad].
+
+        Returns
+        -------
+        Z : ndarray, shape (2,)
+            Generalised forces [N m].
+        """
+        c1, s1, c2, s2 = _trig(q)
+        return -self._gravity_gain * np.array([s1 * c2, c1 * s2])
+
+    def input_matrix(self, q) -> np.ndarray:
+        """Input matrix N(q).
+
+        Parameters
+        ----------
+        q : array_like, shape (2,)
+            Angles [rad].
+
+        Returns
+        -------
+        N : ndarray, shape (2, 2)
+            Maps the forces u [N] to generalised forces [N m].
+        """
+        c1, s1, c2, s2 = _trig(q)
+        return self._input_gain * np.array([[c1 * c2, -s1 * s2], [-s1 * s2, c1 * c2]])
+
+    def disturbance(self, qd, t: float) -> np.ndarray:
+        """Friction and external disturbance d(qd, t) of section 6, times the scale.
+
+        Parameters
+        ----------
+        qd : array_like, shape (2,)
+            Angular velocities [rad/s].
+        t : float
+            Time [s].
+
+        Returns
+        -------
+        d : ndarray, shape (2,)
+            Generalised forces [N m]; zeros when the disturbance is off.
+        """
+        if self._disturbance_gain == 0.0:
+            return np.zeros(2)
+        sin_dq1 = math.sin(float(qd[0]))
+        sin_dq2 = math.sin(float(qd[1]))
+        sin_t = math.sin(float(t))
+        return self._disturbance_gain * np.array(
+            [
+                sin_dq1 + 1.25 * sin_dq2 + 0.25 * sin_t,
+                2.5 * sin_dq1 + 2.0 * sin_dq2 + 0.2 * sin_t,
+            ]
+        )
+
+    # -- derived forms -----------------------------------------------------------------
+
+    def affine(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Affine form (1): qdd = f(x) + G(x) u + H^-1 d.
+
+        Parameters
+        ----------
+        x : array_like, shape (4,)
+            State [q1, dq1, q2, dq2] [rad, rad/s].
+
+        Returns
+        -------
+        f : ndarray, shape (2,)
+            ``-H^-1 (C + Z)`` [rad/s^2].
+        G : ndarray, shape (2, 2)
+            ``H^-1 N`` [rad/s^2 per N].
+        """
+        q, qd = _split(x)
+        h = self.inertia(q)
+        rhs = np.column_stack((-(self.coriolis(q, qd) + self.gravity(q)), self.input_matrix(q)))
+        solved = np.linalg.solve(h, rhs)
+        return solved[:, 0], solved[:, 1:]
+
+    def acceleration(self, t: float, x, u) -> np.ndarray:
+        """Angular accelerations qdd = H^-1 (N u + d - C - Z).
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+        x : array_like, shape (4,)
+            State [q1, dq1, q2, dq2].
+        u : array_like, shape (2,)
+            Forces (u1, u2) [N].
+
+        Returns
+        -------
+        qdd : ndarray, shape (2,)
+            [rad/s^2].
+        """
+        q, qd = _split(x)
+        force = (
+            self.input_matrix(q) @ np.asarray(u, dtype=float)
+            + self.disturbance(qd, t)
+            - self.coriolis(q, qd)
+            - self.gravity(q)
+        )
+        return np.linalg.solve(self.inertia(q), force)
+
+    def rhs(self, t: float, x, u) -> np.ndarray:
+        """State derivative xdot = [dq1, ddq1, dq2, ddq2].
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+        x : array_like, shape (4,)
+            State [q1, dq1, q2, dq2].
+        u : array_like, shape (2,)
+            Forces [N].
+
+        Returns
+        -------
+        xdot : ndarray, shape (4,)
+        """
+        x = np.asarray(x, dtype=float)
+        qdd = self.acceleration(t, x, u)
+        return np.array([x[1], qdd[0], x[3], qdd[1]])
+
+    def energy(self, x) -> float:
+        """Total energy E = qd^T H qd / 2 + m1 g l c1 c2 [J].
+
+        Conserved for u = 0 and d = 0.
+
+        Parameters
+        ----------
+        x : array_like, shape (4,)
+            State [q1, dq1, q2, dq2].
+
+        Returns
+        -------
+        float
+        """
+        q, qd = _split(x)
+        c1, _, c2, _ = _trig(q)
+        return float(0.5 * qd @ self.inertia(q) @ qd + self._gravity_gain * c1 * c2)
+
+
+def _trig(q) -> tuple[float, float, float, float]:
+    """Return (cos q1, sin q1, cos q2, sin q2) as Python floats."""
+    q1, q2 = float(q[0]), float(q[1])
+    return math.cos(q1), math.sin(q1), math.cos(q2), math.sin(q2)
+
+
+def _split(x) -> tuple[np.ndarray, np.ndarray]:
+    """Split a state [q1, dq1, q2, dq2] into q = (q1, q2) and qd = (dq1, dq2)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (4,):
+        raise ValueError(f"x must have shape (4,), got {x.shape}")
+    return x[0::2], x[1::2]
+
+
+def _make_scalar_rhs(
+    *,
+    a: float,
+    b: float,
+    gravity_gain: float,
+    input_gain: float,
+    disturbance_gain: float,
+):
+    """Build the scalar fast path of `PendulumModel.rhs`.
+
+    The constants live in the closure, so the returned function does no attribute
+    look-ups. It evaluates H, C, Z, N and d exactly as the public methods do and solves
+    the 2x2 system by its explicit inverse.
+    """
+    third = 1.0 / 3.0
+    inertia_offdiag_gain = 2.0 * a - b
+    with_disturbance = disturbance_gain != 0.0
+    cos = math.cos
+    sin = math.sin
+
+    def scalar_rhs(t, q1, dq1, q2, dq2, u1, u2):
+        c1 = cos(q1)
+        s1 = sin(q1)
+        c2 = cos(q2)
+        s2 = sin(q2)
+        c1c1 = c1 * c1
+        s1s1 = s1 * s1
+        c2c2 = c2 * c2
+        s2s2 = s2 * s2
+        c1s1 = c1 * s1
+        c2s2 = c2 * s2
+        s1s1_s2s2 = s1s1 * s2s2
+        c1c1_c2c2 = c1c1 * c2c2
+        h11 = b * (third + c2c2 + s1s1_s2s2) - a * (c1c1_c2c2 + s1s1_s2s2)
+        h12 = inertia_offdiag_gain * c1s1 * c2s2
+        h22 = b * (third + s2s2 + c1c1_c2c2) - a * (s1s1_s2s2 + c1c1_c2c2)
+        speed2 = dq1 * dq1 + dq2 * dq2
+        cross = 2.0 * dq1 * dq2
+        cos2q1 = c1c1 - s1s1
+        cos2q2 = c2c2 - s2s2
+        coriolis1 = (
+            a * (speed2 * c1s1 * cos2q2 + cross * cos2q1 * c2s2)
+            + b * (speed2 * c1s1 * s2s2 - cross * c1c1 * c2s2)
+        )
+        coriolis2 = (
+            a * (speed2 * cos2q1 * c2s2 + cross * c1s1 * cos2q2)
+            + b * (speed2 * s1s1 * c2s2 - cross * c1s1 * c2c2)
+        )
+        c1c2 = c1 * c2
+        s1s2 = s1 * s2
+        # N u + d - C - Z, with Z = -m1 g l (s1 c2, c1 s2)
+        force1 = input_gain * (c1c2 * u1 - s1s2 * u2) - coriolis1 + gravity_gain * s1 * c2
+        force2 = input_gain * (c1c2 * u2 - s1s2 * u1) - coriolis2 + gravity_gain * c1 * s2
+        if with_disturbance:
+            sin_dq1 = sin(dq1)
+            sin_dq2 = sin(dq2)
+            sin_t = sin(t)
+            force1 += disturbance_gain * (sin_dq1 + 1.25 * sin_dq2 + 0.25 * sin_t)
+            force2 += disturbance_gain * (2.5 * sin_dq1 + 2.0 * sin_dq2 + 0.2 * sin_t)
+        inv_det = 1.0 / (h11 * h22 - h12 * h12)
+        return (
+            dq1,
+            (h22 * force1 - h12 * force2) * inv_det,
+            dq2,
+            (h11 * force2 - h12 * force1) * inv_det,
+        )
+
+    return scalar_rhs
+
+
+@dataclass(frozen=True)
+class StepperSettings:
+    """Integration settings of `PendulumStepper`.
+
+    Parameters
+    ----------
+    method : {"rk4", "adaptive"}
+        ``"rk4"``: classical fixed-step Runge-Kutta with ``ceil(h / max_substep)`` equal
+        substeps per call. ``"adaptive"``: `scipy.integrate.solve_ivp` with `rtol`/`atol`.
+    max_substep : float
+        Largest RK4 substep [s], > 0. Unused by the adaptive method.
+    rtol, atol : float
+        Relative (> 0) and absolute (>= 0) tolerances of the adaptive method.
+    adaptive_method : {"DOP853", "RK45"}
+        The `solve_ivp` method used by ``method="adaptive"``.
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter and the rule it breaks.
+    """
+
+    method: str = "rk4"
+    max_substep: float = 1e-3
+    rtol: float = 1e-8
+    atol: float = 1e-10
+    adaptive_method: str = "DOP853"
+
+    def __post_init__(self) -> None:
+        if self.method not in _STEPPER_METHODS:
+            raise ValueError(f"method must be one of {_STEPPER_METHODS}, got {self.method!r}")
+        if self.adaptive_method not in _ADAPTIVE_METHODS:
+            raise ValueError(
+                f"adaptive_method must be one of {_ADAPTIVE_METHODS}, got {self.adaptive_method!r}"
+            )
+        for name in ("max_substep", "rtol", "atol"):
+            _check_finite(name, float(getattr(self, name)))
+        if not self.max_substep > 0.0:
+            raise ValueError(f"max_substep must be > 0, got {self.max_substep!r}")
+        if not self.rtol > 0.0:
+            raise ValueError(f"rtol must be > 0, got {self.rtol!r}")
+        if not self.atol >= 0.0:
+            raise ValueError(f"atol must be >= 0, got {self.atol!r}")
+
+
+class PendulumStepper:
+    """Advances the pendulum over communication steps with the input held.
+
+    Modelled on `scipy.integrate.OdeSolver`: explicit state, a public `step`, a status and
+    counters.
+
+    Parameters
+    ----------
+    model : PendulumModel
+        The dynamics.
+    x0 : array_like, shape (4,)
+        Initial state [q1, dq1, q2, dq2] [rad, rad/s].
+    t0 : float
+        Initial time [s].
+    settings : StepperSettings
+        Integration method and its settings.
+
+    Attributes
+    ----------
+    t : float
+        Time of the current state [s].
+    x : ndarray, shape (4,)
+        Current state (a fresh copy on every access).
+    status : {"running", "failed"}
+        "failed" after a step produced a non-finite state or the adaptive solver failed;
+        `step` then refuses to run until `set_state` restores a running state.
+    message : str
+        Why the last step failed; empty otherwise.
+    n_steps : int
+        Accepted internal steps so far (RK4 substeps, or `solve_ivp` steps).
+    n_rhs : int
+        Right-hand-side evaluations so far.
+    n_calls : int
+        Successful calls of `step`.
+    """
+
+    def __init__(
+        self,
+        model: PendulumModel,
+        x0,
+        *,
+        t0: float = 0.0,
+        settings: StepperSettings = StepperSettings(),
+    ) -> None:
+        if not isinstance(model, PendulumModel):
+            raise ValueError(f"model must be a PendulumModel, got {type(model).__name__}")
+        if not isinstance(settings, StepperSettings):
+            raise ValueError(
+                f"settings must be a StepperSettings, got {type(settings).__name__}"
+            )
+        self.model = model
+        self.settings = settings
+        self._state = _check_state("x0", x0)
+        _check_finite("t0", float(t0))
+        self.t = float(t0)
+        self.status = "running"
+        self.message = ""
+        self.n_steps = 0
+        self.n_rhs = 0
+        self.n_calls = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        """Current state [q1, dq1, q2, dq2], shape (4,) (a copy)."""
+        return np.array(self._state)
+
+    def step(self, u, h: float, *, t: float | None = None) -> np.ndarray:
+        """Advance the state over [t, t + h] with the input u held.
+
+        Parameters
+        ----------
+        u : array_like, shape (2,)
+            Forces (u1, u2) [N], held over the step.
+        h : float
+            Step length [s], > 0.
+        t : float, optional
+            Start of the step [s]; defaults to `self.t`. A co-simulation passes
+            ``t0 + n * h`` so that time is never accumulated by repeated addition.
+
+        Returns
+        -------
+        x : ndarray, shape (4,)
+            The state at t + h (also `self.x`); `self.t` becomes t + h.
+
+        Raises
+        ------
+        ValueError
+            If h <= 0 or h, t or u is not finite (naming it), or u has the wrong shape.
+        RuntimeError
+            If the stepper has failed before.
+        FloatingPointError
+            If the step produced a non-finite state or the adaptive solver failed. The
+            state and time stay those before the call, and `status` becomes "failed".
+        """
+        if self.status != "running":
+            raise RuntimeError(
+                f"stepper status is {self.status!r} ({self.message}); restore a running "
+                "state with set_state before stepping"
+            )
+        h = float(h)
+        _check_finite("h", h)
+        if not h > 0.0:
+            raise ValueError(f"h must be > 0, got {h!r}")
+        t_start = self.t if t is None else float(t)
+        _check_finite("t", t_start)
+        u1, u2 = _check_input(u)
+        try:
+            if self.settings.method == "rk4":
+                new_state, n_steps, n_rhs = self._integrate_rk4(t_start, h, u1, u2)
+            else:
+                new_state, n_steps, n_rhs = self._integrate_adaptive(t_start, h, u1, u2)
+        except (ValueError, OverflowError, ZeroDivisionError) as error:
+            # math.sin(inf), float ** overflow and a singular H end up here
+            return self._fail(f"arithmetic failure at t = {t_start!r}, h = {h!r}: {error}")
+        if not all(math.isfinite(value) for value in new_state):
+            return self._fail(f"non-finite state at t = {t_start + h!r} (step from t = {t_start!r})")
+        self._state = new_state
+        self.t = t_start + h
+        self.n_steps += n_steps
+        self.n_rhs += n_rhs
+        self.n_calls += 1
+        return self.x
+
+    def _fail(self, message: str):
+        self.status = "failed"
+        self.message = message
+        raise FloatingPointError(message)
+
+    def _integrate_rk4(self, t, h, u1, u2):
+        ratio = h / self.settings.max_substep
+        # the tolerance keeps h = 3 * max_substep at 3 substeps despite rounding
+        n_sub = max(1, math.ceil(ratio * (1.0 - 1e-12)))
+        dt = h / n_sub
+        half = 0.5 * dt
+        sixth = dt / 6.0
+        rhs = self.model.scalar_rhs
+        y0, y1, y2, y3 = self._state
+        for j in range(n_sub):
+            ts = t + j * dt
+            tm = ts + half
+            k1 = rhs(ts, y0, y1, y2, y3, u1, u2)
+            k2 = rhs(tm, y0 + half * k1[0], y1 + half * k1[1], y2 + half * k1[2], y3 + half * k1[3], u1, u2)
+            k3 = rhs(tm, y0 + half * k2[0], y1 + half * k2[1], y2 + half * k2[2], y3 + half * k2[3], u1, u2)
+            k4 = rhs(ts + dt, y0 + dt * k3[0], y1 + dt * k3[1], y2 + dt * k3[2], y3 + dt * k3[3], u1, u2)
+            y0 += sixth * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            y1 += sixth * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            y2 += sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            y3 += sixth * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+        return (y0, y1, y2, y3), n_sub, 4 * n_sub
+
+    def _integrate_adaptive(self, t, h, u1, u2):
+        rhs = self.model.scalar_rhs
+
+        def fun(time, y):
+            return rhs(time, y[0], y[1], y[2], y[3], u1, u2)
+
+        solution = solve_ivp(
+            fun,
+            (t, t + h),
+            self._state,
+            method=self.settings.adaptive_method,
+            rtol=self.settings.rtol,
+            atol=self.settings.atol,
+        )
+        if not solution.success:
+            self._fail(f"solve_ivp failed on [{t!r}, {t + h!r}]: {solution.message}")
+        end = solution.y[:, -1]
+        return tuple(float(value) for value in end), len(solution.t) - 1, int(solution.nfev)
+
+    def get_state(self) -> dict:
+        """All mutable state as a JSON-safe dict (floats, a list, ints, strings).
+
+        Returns
+        -------
+        dict
+            Keys ``t``, ``x`` (list of 4 floats), ``status``, ``message``, ``n_steps``,
+            ``n_rhs``, ``n_calls``. Model and settings are construction data, not state.
+        """
+        return {
+            "t": self.t,
+            "x": [float(value) for value in self._state],
+            "status": self.status,
+            "message": self.message,
+            "n_steps": self.n_steps,
+            "n_rhs": self.n_rhs,
+            "n_calls": self.n_calls,
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore a state produced by `get_state` (bit-identical continuation).
+
+        Parameters
+        ----------
+        state : dict
+            As returned by `get_state` (possibly after a JSON round trip).
+
+        Raises
+        ------
+        ValueError
+            If a key is missing or a value is invalid (naming it).
+        """
+        missing = [key for key in _STATE_KEYS if key not in state]
+        if missing:
+            raise ValueError(f"state is missing the keys {missing}")
+        x = _check_state("state['x']", state["x"])
+        t = float(state["t"])
+        _check_finite("state['t']", t)
+        if state["status"] not in _STATUSES:
+            raise ValueError(f"state['status'] must be one of {_STATUSES}, got {state['status']!r}")
+        counters = {}
+        for key in ("n_steps", "n_rhs", "n_calls"):
+            value = state[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"state[{key!r}] must be an int >= 0, got {value!r}")
+            counters[key] = value
+        self._state = x
+        self.t = t
+        self.status = state["status"]
+        self.message = str(state["message"])
+        self.n_steps = counters["n_steps"]
+        self.n_rhs = counters["n_rhs"]
+        self.n_calls = counters["n_calls"]
+
+
+_STATE_KEYS = ("t", "x", "status", "message", "n_steps", "n_rhs", "n_calls")
+
+
+def _check_state(name: str, x) -> tuple[float, float, float, float]:
+    array = np.asarray(x, dtype=float)
+    if array.shape != (4,):
+        raise ValueError(f"{name} must have shape (4,), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array.tolist()}")
+    return tuple(float(value) for value in array)
+
+
+def _check_input(u) -> tuple[float, float]:
+    try:
+        u1, u2 = u
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"u must have 2 components, got {u!r}") from error
+    u1 = float(u1)
+    u2 = float(u2)
+    if not (math.isfinite(u1) and math.isfinite(u2)):
+        raise ValueError(f"u must be finite, got [{u1!r}, {u2!r}]")
+    return u1, u2
