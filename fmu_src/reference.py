@@ -1,0 +1,158 @@
+"""Reference trajectories y_d(t) with analytic derivatives (section 6 targets)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Sinusoid", "ReferenceTrajectory"]
+
+
+@dataclass(frozen=True)
+class Sinusoid:
+    """One target ``y(t) = offset + amplitude sin(frequency t + phase)``.
+
+    Parameters
+    ----------
+    amplitude : float
+        [rad]; any finite value.
+    frequency : float
+        Angular frequency [rad/s]; any finite value (0 gives a constant).
+    phase : float
+        [rad].
+    offset : float
+        [rad].
+
+    Raises
+    ------
+    ValueError
+        If a value is not finite (naming it).
+    """
+
+    amplitude: float
+    frequency: float
+    phase: float = 0.0
+    offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "frequency", "phase", "offset"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not math.isfinite(float(value)):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+    def evaluate(self, t: float) -> tuple[float, float, float]:
+        """Value and analytic derivatives at time t.
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+
+        Returns
+        -------
+        y, dy, ddy : float
+            [rad], [rad/s], [rad/s^2].
+        """
+        angle = self.frequency * t + self.phase
+        sine = math.sin(angle)
+        return (
+            self.offset + self.amplitude * sine,
+            self.amplitude * self.frequency * math.cos(angle),
+            -self.amplitude * self.frequency**2 * sine,
+        )
+
+
+@dataclass(frozen=True)
+class ReferenceTrajectory:
+    """The vector of targets y_d(t), one `Sinusoid` per output.
+
+    Parameters
+    ----------
+    components : tuple of Sinusoid
+        One per output (m >= 1). A list is accepted and stored as a tuple.
+
+    Raises
+    ------
+    ValueError
+        If `components` is empty or holds something other than `Sinusoid`.
+    """
+
+    components: tuple[Sinusoid, ...]
+    _amplitude: np.ndarray = field(init=False, repr=False, compare=False)
+    _frequency: np.ndarray = field(init=False, repr=False, compare=False)
+    _phase: np.ndarray = field(init=False, repr=False, compare=False)
+    _offset: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        try:
+            components = tuple(self.components)
+        except TypeError as error:
+            raise ValueError(
+                f"components must be a sequence of Sinusoid, got {self.components!r}"
+            ) from error
+        if not components:
+            raise ValueError("components must hold at least one Sinusoid")
+        for index, component in enumerate(components):
+            if not isinstance(component, Sinusoid):
+                raise ValueError(
+                    f"components[{index}] must be a Sinusoid, got {type(component).__name__}"
+                )
+        # frozen: the cached coefficient vectors are set once here
+        object.__setattr__(self, "components", components)
+        for name in ("amplitude", "frequency", "phase", "offset"):
+            values = np.array([getattr(c, name) for c in components], dtype=float)
+            values.setflags(write=False)
+            object.__setattr__(self, "_" + name, values)
+
+    @classmethod
+    def paper(cls) -> "ReferenceTrajectory":
+        """The targets of section 6 (NOTES.md section 2).
+
+        ``qd1 = (pi/15) sin t`` and ``qd2 = (pi/10) cos t``: the paper prints
+        ``(pi/15) cos t + (pi/30) cos t``, which is ``(pi/10) cos t``.
+        """
+        return cls(
+            (
+                Sinusoid(amplitude=math.pi / 15.0, frequency=1.0, phase=0.0, offset=0.0),
+                Sinusoid(amplitude=math.pi / 10.0, frequency=1.0, phase=math.pi / 2.0, offset=0.0),
+            )
+        )
+
+    @classmethod
+    def constant(cls, values) -> "ReferenceTrajectory":
+        """Constant set-points (zero derivatives).
+
+        Parameters
+        ----------
+        values : array_like, shape (m,)
+            Set-points [rad].
+        """
+        return cls(tuple(Sinusoid(0.0, 0.0, 0.0, float(v)) for v in np.ravel(values)))
+
+    @property
+    def m(self) -> int:
+        """Number of outputs."""
+        return len(self.components)
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Targets and their analytic derivatives at time t.
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+
+        Returns
+        -------
+        yd, dyd, ddyd : ndarray, shape (m,)
+            [rad], [rad/s], [rad/s^2]; fresh arrays.
+        """
+        angle = self._frequency * t + self._phase
+        sine = np.sin(angle)
+        scaled = self._amplitude * self._frequency
+        return (
+            self._offset + self._amplitude * sine,
+            scaled * np.cos(angle),
+            -scaled * self._frequency * sine,
+        )
