@@ -678,16 +678,19 @@ class PendulumStepper:
         rhs = self.model.scalar_rhs
 
         def fun(time, y):
-            return rhs(time, y[0], y[1], y[2], y[3], u1, u2)
+            y0, y1, y2, y3 = y.tolist()
+            return rhs(time, y0, y1, y2, y3, u1, u2)
 
-        solution = solve_ivp(
-            fun,
-            (t, t + h),
-            self._state,
-            method=self.settings.adaptive_method,
-            rtol=self.settings.rtol,
-            atol=self.settings.atol,
-        )
+        # overflow becomes a failed step below, reported by FloatingPointError
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            solution = solve_ivp(
+                fun,
+                (t, t + h),
+                self._state,
+                method=self.settings.adaptive_method,
+                rtol=self.settings.rtol,
+                atol=self.settings.atol,
+            )
         if not solution.success:
             self._fail(f"solve_ivp failed on [{t!r}, {t + h!r}]: {solution.message}")
         end = solution.y[:, -1]
