@@ -1,0 +1,259 @@
+"""Build the project's FMUs (PendulumPlant, RNFCController) with pythonfmu.
+
+Each FMU bundles
+
+* a copy of ``fmu_src`` (plus the adapters' shared ``fmi_common`` module) under a package
+  name unique per FMU and per source version, ``rnfc_<kind>_src_<hash8>``;
+* its slave module, generated from the adapter with its imports rewritten to that
+  package, under a unique name ``rnfc_<kind>_<hash8>.py``;
+* ``resources/build-info.json``: the source hash, the project and pythonfmu versions and
+  the GUID (also in the modelDescription: ``guid``, ``version``, ``generationTool``).
+
+All FMUs in one process share ``sys.modules``; the unique names keep two FMUs, or two
+versions of one FMU, from silently running each other's code, and the slave checks at
+instantiate that the code it runs is its own bundle's.
+
+The source hash covers every file that goes into the FMU plus this module, the project
+version and the pythonfmu version. A build whose hash matches the FMU already in the
+output folder is skipped; pythonfmu's own GUIDs change on every build, so the FMU file
+itself is never compared.
+"""
+from __future__ import annotations
+
+import ast
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+import sys
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import __version__
+
+__all__ = ["FmuSpec", "FMU_SPECS", "build_fmus", "build_fmu", "source_hash", "read_build_info"]
+
+logger = logging.getLogger(__name__)
+
+BUILD_INFO_FILE = "build-info.json"
+_BUILD_INFO_LINE = re.compile(r"^BUILD_INFO = None\s*$", re.MULTILINE)
+_SHARED_MODULE = "fmi_common"
+
+
+@dataclass(frozen=True)
+class FmuSpec:
+    """What one FMU is made of.
+
+    Parameters
+    ----------
+    model : str
+        Slave class name = modelName = modelIdentifier.
+    adapter_package : str
+        Package holding the adapter module (``plant_fmu`` or ``controller_fmu``).
+    adapter_module : str
+        Adapter module file name inside it.
+    prefix : str
+        Start of the generated names (``rnfc_plant`` -> ``rnfc_plant_src_<hash8>``).
+    """
+
+    model: str
+    adapter_package: str
+    adapter_module: str
+    prefix: str
+
+
+FMU_SPECS = (
+    FmuSpec("PendulumPlant", "plant_fmu", "pendulum_plant.py", "rnfc_plant"),
+    FmuSpec("RNFCController", "controller_fmu", "rnfc_controller.py", "rnfc_controller"),
+)
+
+
+def _package_dir(name: str) -> Path:
+    module = __import__(name)
+    return Path(module.__file__).resolve().parent
+
+
+def _python_files(folder: Path) -> list[Path]:
+    return sorted(
+        path for path in folder.rglob("*.py")
+        if "__pycache__" not in path.relative_to(folder).parts
+    )
+
+
+def _sources(spec: FmuSpec) -> dict[str, Path]:
+    """Logical name -> file of everything that determines the FMU's behaviour."""
+    fmu_src = _package_dir("fmu_src")
+    files = {f"fmu_src/{p.relative_to(fmu_src).as_posix()}": p for p in _python_files(fmu_src)}
+    files[f"plant_fmu/{_SHARED_MODULE}.py"] = _package_dir("plant_fmu") / f"{_SHARED_MODULE}.py"
+    files[f"{spec.adapter_package}/{spec.adapter_module}"] = (
+        _package_dir(spec.adapter_package) / spec.adapter_module
+    )
+    files["cosim/fmu_build.py"] = Path(__file__).resolve()
+    return files
+
+
+def _pythonfmu_version() -> str:
+    from pythonfmu._version import __version__ as version
+    return version
+
+
+def source_hash(spec: FmuSpec) -> tuple[str, dict[str, str]]:
+    """SHA-256 of the FMU's sources and tool versions.
+
+    Returns
+    -------
+    digest : str
+        Hex digest over all files (by logical name), the project and pythonfmu versions.
+    files : dict of str to str
+        Logical file name -> hex SHA-256 of its bytes.
+    """
+    digest = hashlib.sha256()
+    files = {}
+    for name, path in sorted(_sources(spec).items()):
+        data = path.read_bytes()
+        files[name] = hashlib.sha256(data).hexdigest()
+        digest.update(name.encode() + b"\0" + files[name].encode() + b"\0")
+    digest.update(f"rnfc-cosim={__version__}\0pythonfmu={_pythonfmu_version()}\0model={spec.model}".encode())
+    return digest.hexdigest(), files
+
+
+def read_build_info(fmu_path: Path) -> dict | None:
+    """The ``resources/build-info.json`` of an FMU, or None if absent or unreadable."""
+    try:
+        with zipfile.ZipFile(fmu_path) as archive:
+            return json.loads(archive.read(f"resources/{BUILD_INFO_FILE}").decode("utf-8"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def _generate_slave(adapter_source: str, *, package: str, adapter_package: str, info: dict) -> str:
+    """Rewrite the adapter's imports to the bundle package and fill in BUILD_INFO."""
+    text = re.sub(r"^(\s*)from fmu_src(?=[.\s])", rf"\1from {package}", adapter_source, flags=re.MULTILINE)
+    text = re.sub(
+        rf"^(\s*)from plant_fmu\.{_SHARED_MODULE}(?=\s)",
+        rf"\1from {package}.{_SHARED_MODULE}",
+        text,
+        flags=re.MULTILINE,
+    )
+    text, count = _BUILD_INFO_LINE.subn(f"BUILD_INFO = {info!r}", text)
+    if count != 1:
+        raise RuntimeError(f"the {adapter_package} adapter must contain exactly one line 'BUILD_INFO = None'")
+    # nothing may still import the unbundled packages: it would run code outside the FMU
+    for node in ast.walk(ast.parse(text)):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module]
+        for name in names:
+            if name.split(".")[0] in ("fmu_src", "plant_fmu", "controller_fmu", "cosim"):
+                raise RuntimeError(
+                    f"the {adapter_package} adapter imports {name!r} in a form the build cannot "
+                    "rewrite; use 'from fmu_src.<module> import ...'"
+                )
+    return text
+
+
+def _forget_modules(*names: str) -> None:
+    for key in list(sys.modules):
+        if any(key == name or key.startswith(name + ".") for name in names):
+            del sys.modules[key]
+
+
+def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
+    """Build one FMU into ``out_dir/<model>.fmu`` unless an identical build is there.
+
+    Parameters
+    ----------
+    spec : FmuSpec
+    out_dir : Path
+        Output folder (created if missing).
+    force : bool
+        Rebuild even when the source hash is unchanged.
+
+    Returns
+    -------
+    Path
+        The FMU file.
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / f"{spec.model}.fmu"
+    digest, files = source_hash(spec)
+    if not force and target.exists():
+        existing = read_build_info(target)
+        if existing is not None and existing.get("source_hash") == digest:
+            logger.info("%s is up to date (source sha256 %s)", target, digest[:12])
+            return target
+
+    short = digest[:8]
+    package = f"{spec.prefix}_src_{short}"
+    module = f"{spec.prefix}_{short}"
+    info = {
+        "model": spec.model,
+        "source_hash": digest,
+        "guid": str(uuid.uuid5(uuid.NAMESPACE_URL, f"rnfc-cosim:{spec.model}:{digest}")),
+        "project_version": __version__,
+        "pythonfmu_version": _pythonfmu_version(),
+        "package": package,
+        "module": module,
+    }
+    sources = _sources(spec)
+    adapter = sources[f"{spec.adapter_package}/{spec.adapter_module}"].read_text(encoding="utf-8")
+    slave_text = _generate_slave(adapter, package=package, adapter_package=spec.adapter_package, info=info)
+
+    with tempfile.TemporaryDirectory(prefix=f".{spec.prefix}-", dir=out_dir) as staging_name:
+        staging = Path(staging_name)
+        bundle = staging / package
+        shutil.copytree(_package_dir("fmu_src"), bundle, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        if (bundle / f"{_SHARED_MODULE}.py").exists():
+            raise RuntimeError(f"fmu_src must not contain a module named {_SHARED_MODULE!r}")
+        shutil.copy2(sources[f"plant_fmu/{_SHARED_MODULE}.py"], bundle / f"{_SHARED_MODULE}.py")
+        script = staging / f"{module}.py"
+        script.write_text(slave_text, encoding="utf-8")
+        (staging / BUILD_INFO_FILE).write_text(
+            json.dumps({**info, "files": files}, indent=2, sort_keys=True) + "\n", encoding="utf-8"
+        )
+        built_dir = staging / "out"
+        saved_path = list(sys.path)
+        try:
+            built = FmuBuilder.build_FMU(
+                script,
+                dest=built_dir,
+                project_files=[bundle, staging / BUILD_INFO_FILE],
+                canGetAndSetFMUstate=True,
+                canSerializeFMUstate=True,
+            )
+        finally:
+            # the builder imports the slave module and leaves its folder on sys.path;
+            # neither may leak into an importing process (e.g. one that then loads the FMU)
+            sys.path[:] = saved_path
+            _forget_modules(module, package)
+        os.replace(built, target)
+    logger.info("built %s (source sha256 %s)", target, digest[:12])
+    return target
+
+
+def build_fmus(out_dir, *, force: bool = False) -> dict[str, Path]:
+    """Build both FMUs; skip each whose source hash matches the FMU already there.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output folder, created if missing.
+    force : bool
+        Rebuild even when nothing changed.
+
+    Returns
+    -------
+    dict
+        ``{"PendulumPlant": Path, "RNFCController": Path}``.
+    """
+    return {spec.model: build_fmu(spec, Path(out_dir), force=force) for spec in FMU_SPECS}
