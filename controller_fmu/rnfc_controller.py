@@ -1,0 +1,294 @@
+"""FMI 2.0 co-simulation adapter of the robust neuro-fuzzy controller (slave class `RNFCController`).
+
+Declares the variables and forwards to `fmu_src.rnfc`; no control math here.
+
+Semantics (FMU_SRC_API.md, "Co-simulation semantics"): ``doStep(t, h)`` samples the inputs
+set before the call and runs ``controller.step(t, h, x)``. The outputs after the step are
+that sample's values (u, qd, e, u_r computed at t: the command held over [t, t + h]), with
+ise and the adaptation diagnostics after the update. Before the first step (also in
+initialization mode) the outputs are a preview ``controller.control(t_start, x)`` from the
+current inputs, with ise = 0.
+
+``r_weight`` = 0 (the default) means R = 2 rho^2 I, the paper's choice.
+
+The build (`cosim.fmu_build`) turns this file into a uniquely named slave module, with
+its ``fmu_src`` and ``plant_fmu.fmi_common`` imports rewritten to the FMU's bundle
+package and `BUILD_INFO` filled in.
+"""
+from __future__ import annotations
+
+import math
+import re
+
+from pythonfmu.enums import Fmi2Status
+
+from fmu_src.reference import ReferenceTrajectory, Sinusoid
+from fmu_src.rnfc import RNFCController as RNFCModel
+from fmu_src.rnfc import RNFCParameters
+from plant_fmu.fmi_common import ProjectSlave, VariableSpec
+
+#: Filled in by the build; None when the adapter runs from the source tree.
+BUILD_INFO = None
+
+_DEFAULT_PARAMETERS = RNFCParameters()
+_DEFAULT_REFERENCE = ReferenceTrajectory.paper()
+
+STATE_INPUTS = (
+    VariableSpec("q1", "Real", "input", "measured plant angle q1 (sampled at the start of each step)", "rad"),
+    VariableSpec("dq1", "Real", "input", "measured plant angular velocity dq1", "rad/s"),
+    VariableSpec("q2", "Real", "input", "measured plant angle q2", "rad"),
+    VariableSpec("dq2", "Real", "input", "measured plant angular velocity dq2", "rad/s"),
+)
+REFERENCE_INPUTS = tuple(
+    VariableSpec(f"{prefix}qd{i}_in", "Real", "input",
+                 f"external reference: {text} of target {i} (used when external_reference is true)", unit)
+    for i in (1, 2)
+    for prefix, text, unit in (("", "value", "rad"), ("d", "first derivative", "rad/s"),
+                               ("dd", "second derivative", "rad/s2"))
+)
+INPUTS = STATE_INPUTS + REFERENCE_INPUTS
+
+OUTPUTS = (
+    VariableSpec("u1", "Real", "output", "control force u1 (17), held over the step that computed it", "N"),
+    VariableSpec("u2", "Real", "output", "control force u2 (17)", "N"),
+    VariableSpec("qd1", "Real", "output", "reference qd1 at the sample time", "rad"),
+    VariableSpec("qd2", "Real", "output", "reference qd2 at the sample time", "rad"),
+    VariableSpec("e1", "Real", "output", "tracking error qd1 - q1 at the sample time", "rad"),
+    VariableSpec("e2", "Real", "output", "tracking error qd2 - q2 at the sample time", "rad"),
+    VariableSpec("ise1", "Real", "output", "running integral of e1^2 dt (left rectangle rule)", "rad2.s"),
+    VariableSpec("ise2", "Real", "output", "running integral of e2^2 dt", "rad2.s"),
+    VariableSpec("ur1", "Real", "output", "robust term u_r1 = -(R^-1 B^T P e)_1 of (25)", "N"),
+    VariableSpec("ur2", "Real", "output", "robust term u_r2 of (25)", "N"),
+    VariableSpec("phi_norm", "Real", "output", "Frobenius norm of phi (direct consequents)", "N"),
+    VariableSpec("theta_norm", "Real", "output", "Frobenius norm of theta (f_hat consequents)", "rad/s2"),
+    VariableSpec("w_norm", "Real", "output", "Frobenius norm of w (G_hat consequents)", "rad/(N.s2)"),
+    VariableSpec("g_hat_margin", "Real", "output",
+                 "min_i (g_ii - sum_j!=i |g_ij|) of G_hat at the last sample: > 0 means invertible",
+                 "rad/(N.s2)"),
+)
+
+#: FMI name -> RNFCParameters field (only where they differ)
+_FIELD = {"lambda": "lam"}
+
+DESIGN_PARAMETERS = (
+    VariableSpec("rho", "Real", "parameter", "attenuation level rho of (29) (> 0)", "1"),
+    VariableSpec("lambda", "Real", "parameter", "weight of the direct control in (17), in [0, 1]", "1"),
+    VariableSpec("alpha", "Real", "parameter", "adaptation gain of phi, law (26) (> 0)", "1"),
+    VariableSpec("beta", "Real", "parameter", "adaptation gain of theta, law (27) (> 0)", "1"),
+    VariableSpec("gamma", "Real", "parameter", "adaptation gain of w, law (28) (> 0)", "1"),
+    VariableSpec("q_weight", "Real", "parameter", "Q = q_weight I in (29) (> 0)", "1"),
+    VariableSpec("r_weight", "Real", "parameter",
+                 "R = r_weight I in (25), (29); 0 means 2 rho^2 (the paper); condition (33): r_weight <= 2 rho^2",
+                 "1"),
+    VariableSpec("alpha1", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "rad/s"),
+    VariableSpec("alpha2", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "rad/s2"),
+    VariableSpec("mf_count", "Integer", "parameter", "Gaussian sets per input (>= 2); mf_count^4 rules"),
+    VariableSpec("mf_span", "Real", "parameter", "set centres evenly spaced in [-mf_span, mf_span] (> 0)", "1"),
+    VariableSpec("mf_width", "Real", "parameter", "standard deviation of every Gaussian set (> 0)", "1"),
+    VariableSpec("g0", "Real", "parameter", "initial w_ii (G_hat starts at g0 I), in [g_min, g_max]", "rad/(N.s2)"),
+    VariableSpec("g_min", "Real", "parameter", "lower projection bound on w_ii (> 0)", "rad/(N.s2)"),
+    VariableSpec("g_max", "Real", "parameter", "upper projection bound on w_ii (> g_min)", "rad/(N.s2)"),
+    VariableSpec("w_offdiag_max", "Real", "parameter",
+                 "projection bound on |w_ij|, i != j; (m - 1) w_offdiag_max < g_min", "rad/(N.s2)"),
+    VariableSpec("phi_max", "Real", "parameter", "Euclidean bound on each row of phi, (21) (> 0)", "N"),
+    VariableSpec("theta_max", "Real", "parameter", "Euclidean bound on each row of theta, (22) (> 0)", "rad/s2"),
+    VariableSpec("adaptation", "Boolean", "parameter", "adapt phi, theta and w; false freezes them (ablations)"),
+)
+REFERENCE_PARAMETERS = tuple(
+    VariableSpec(f"qd{i}_{part}", "Real", "parameter",
+                 f"internal reference qd{i} = offset + amplitude sin(frequency t + phase): {part}", unit)
+    for i in (1, 2)
+    for part, unit in (("amplitude", "rad"), ("frequency", "rad/s"), ("phase", "rad"), ("offset", "rad"))
+)
+PARAMETERS = DESIGN_PARAMETERS + REFERENCE_PARAMETERS + (
+    VariableSpec("external_reference", "Boolean", "parameter",
+                 "true: the inputs qd1_in ... ddqd2_in replace the internal reference generator"),
+)
+
+_OUTPUT_INDEX = {spec.name: index for index, spec in enumerate(OUTPUTS)}
+
+
+def _parameter_defaults() -> dict:
+    defaults = {}
+    for spec in DESIGN_PARAMETERS:
+        value = getattr(_DEFAULT_PARAMETERS, _FIELD.get(spec.name, spec.name))
+        defaults[spec.name] = 0.0 if (spec.name == "r_weight" and value is None) else value
+    for i, component in enumerate(_DEFAULT_REFERENCE.components, start=1):
+        for part in ("amplitude", "frequency", "phase", "offset"):
+            defaults[f"qd{i}_{part}"] = float(getattr(component, part))
+    defaults["external_reference"] = False
+    return defaults
+
+
+class RNFCController(ProjectSlave):
+    """The RNFC of Lin & Chen for the 2-D pendulum (m = 2), as a co-simulation slave."""
+
+    build_info = BUILD_INFO
+    description = "Robust neuro-fuzzy controller (RNFC) of Lin & Chen, sampled and held per step"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        converters = {"Real": float, "Integer": int, "Boolean": bool}
+        for name, value in _parameter_defaults().items():
+            setattr(self, "_v_" + name, value)
+        for spec in PARAMETERS:
+            self._declare_attribute(spec, converters[spec.kind])
+        for spec in INPUTS:
+            setattr(self, "_v_" + spec.name, 0.0)
+            self._declare_attribute(spec, float)
+        for index, spec in enumerate(OUTPUTS):
+            self._declare(spec, getter=self._output_getter(index), setter=None)
+
+        # constructed lazily: the build instantiates this class only to read start values
+        self._controller: RNFCModel | None = None
+        self._controller_key = None
+        self._outputs: list[float] | None = None  # after the first step; None: preview
+        self._preview_key = None
+        self._preview: list[float] = []
+        self._time = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _parameter_values(self) -> dict:
+        return {spec.name: getattr(self, "_v_" + spec.name) for spec in PARAMETERS}
+
+    def _make_controller(self) -> RNFCModel:
+        """The fmu_src controller for the current parameter values (cached while they hold)."""
+        key = tuple(self._parameter_values().items())
+        if self._controller is None or key != self._controller_key:
+            fields = {
+                _FIELD.get(spec.name, spec.name): getattr(self, "_v_" + spec.name) for spec in DESIGN_PARAMETERS
+            }
+            reference = ReferenceTrajectory(tuple(
+                Sinusoid(**{part: getattr(self, f"_v_qd{i}_{part}")
+                            for part in ("amplitude", "frequency", "phase", "offset")})
+                for i in (1, 2)
+            ))
+            self._controller = RNFCModel(RNFCParameters(**fields), reference=reference)
+            self._controller_key = key
+        return self._controller
+
+    def _state_input(self) -> list[float]:
+        return [self._v_q1, self._v_dq1, self._v_q2, self._v_dq2]
+
+    def _external_reference(self):
+        if not self._v_external_reference:
+            return None
+        return (
+            [self._v_qd1_in, self._v_qd2_in],
+            [self._v_dqd1_in, self._v_dqd2_in],
+            [self._v_ddqd1_in, self._v_ddqd2_in],
+        )
+
+    @staticmethod
+    def _output_list(out, ise, diagnostics) -> list[float]:
+        e = out.error
+        return [
+            float(out.u[0]), float(out.u[1]), float(out.yd[0]), float(out.yd[1]),
+            float(e[0]), float(e[2]), float(ise[0]), float(ise[1]),
+            float(out.robust_term[0]), float(out.robust_term[1]),
+            diagnostics["phi_norm"], diagnostics["theta_norm"], diagnostics["w_norm"],
+            diagnostics["g_hat_margin"],
+        ]
+
+    # ------------------------------------------------------------------ outputs
+    def _output_getter(self, index: int):
+        def getter():
+            outputs = self._outputs if self._outputs is not None else self._preview_outputs()
+            return outputs[index]
+        return getter
+
+    def _preview_outputs(self) -> list[float]:
+        """``control(t_start, x_in)`` with ise = 0, from the current inputs and parameters."""
+        inputs = tuple(getattr(self, "_v_" + spec.name) for spec in INPUTS)
+        key = (tuple(self._parameter_values().items()), self._start_time, inputs)
+        if key != self._preview_key:
+            try:
+                controller = self._make_controller()
+                x = self._state_input()
+                out = controller.control(self._start_time, x, reference=self._external_reference())
+                self._preview = self._output_list(out, (0.0, 0.0), controller.diagnostics(x=x))
+            except (ValueError, FloatingPointError, ZeroDivisionError):
+                # invalid parameters (exitInitializationMode reports them) or inputs not set yet
+                self._preview = [math.nan] * len(OUTPUTS)
+            self._preview_key = key
+        return self._preview
+
+    # ------------------------------------------------------------------ initialisation
+    def _initialize(self) -> None:
+        self._make_controller()
+        self._outputs = None
+        self._time = self._start_time
+
+    def _translate_message(self, message: str) -> str:
+        return re.sub(r"\blam\b", "lambda", message)
+
+    def _time_for_log(self) -> float:
+        return self._time
+
+    # ------------------------------------------------------------------ stepping
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        self._time = float(current_time)
+        if not self._initialized:
+            self._raise_logged("fmi2DoStep called before exitInitializationMode")
+        used = STATE_INPUTS + (REFERENCE_INPUTS if self._v_external_reference else ())
+        problem = self._check_finite_inputs(
+            ((spec.name, getattr(self, "_v_" + spec.name)) for spec in used), current_time
+        )
+        if problem is not None:
+            self.log(problem, Fmi2Status.discard)
+            return False
+        controller = self._controller
+        try:
+            out = controller.step(current_time, step_size, self._state_input(),
+                                  reference=self._external_reference())
+        except (ValueError, FloatingPointError, ZeroDivisionError) as exc:
+            # refused sample (bad h, non-finite control): the controller kept its state
+            self.log(
+                f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: "
+                f"{type(exc).__name__}: {exc}",
+                Fmi2Status.discard,
+            )
+            return False
+        except Exception as exc:
+            self._log_exception("fmi2DoStep", exc, Fmi2Status.error)
+            raise
+        self._outputs = self._output_list(out, controller.ise, controller.diagnostics())
+        return True
+
+    # ------------------------------------------------------------------ FMU state
+    def _get_fmu_state(self) -> dict:
+        result: list[dict] = []
+
+        def action():
+            state = self._state_header()
+            state.update(
+                parameters=self._parameter_values(),
+                inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
+                initialized=self._initialized,
+                start_time=self._start_time,
+                time=self._time,
+                outputs=None if self._outputs is None else list(self._outputs),
+                controller=None if not self._initialized else self._controller.get_state(),
+            )
+            result.append(state)
+        self._guarded("fmi2GetFMUstate", action)
+        return result[0]
+
+    def _set_fmu_state(self, state: dict) -> None:
+        def action():
+            self._check_state_header(state)
+            for name, value in state["parameters"].items():
+                setattr(self, "_v_" + name, value)
+            for name, value in state["inputs"].items():
+                setattr(self, "_v_" + name, value)
+            self._start_time = state["start_time"]
+            self._time = state["time"]
+            self._initialized = state["initialized"]
+            self._outputs = None if state["outputs"] is None else list(state["outputs"])
+            self._preview_key = None
+            if state["controller"] is not None:
+                self._make_controller().set_state(state["controller"])
+            else:
+                # a state from before initialisation: a pristine controller
+                self._controller = None
+        self._guarded("fmi2SetFMUstate", action)
