@@ -237,6 +237,8 @@ def read_csv(path: str | Path) -> Trace:
     if len(names) < 2:
         raise ConfigError("needs a time column and at least one variable column (line 1)",
                           source=source)
+    if not body.strip():
+        raise ConfigError("no data rows after the header", source=source)
     try:
         data = np.loadtxt(io.StringIO(body), delimiter=",", dtype=float, ndmin=2,
                           comments=None)
