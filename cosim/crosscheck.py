@@ -68,7 +68,7 @@ MAX_FILE_BYTES = 1_000_000
 _OPT_KEYS = ("StartTime", "StopTime", "StepSize", "RelTol")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class Trace:
     """Sampled signals on one time grid.
 

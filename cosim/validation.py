@@ -212,7 +212,7 @@ class BandMethod:
 Method = Union[ToleranceMethod, TubeMethod, BandMethod]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class VariableReport:
     """The verdict on one variable.
 
@@ -255,7 +255,7 @@ class VariableReport:
     upper: np.ndarray = field(repr=False)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class ValidationReport:
     """The verdict on a result trace.
 
