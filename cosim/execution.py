@@ -1,0 +1,381 @@
+"""The execution: owns the instances, the time, the step counter and the initialisation.
+
+Time is never accumulated: base step ``k`` starts at ``t_k = t0 + k h``.  The run
+has ``K`` base steps; when ``stop - t0`` is not a multiple of ``h`` the last one
+ends at ``stop`` (shortened).  Instance ``i`` steps at base steps ``k`` with
+``k % M_i == 0`` with step size ``M_i h``; its last step ends at ``stop``.
+
+Initialisation protocol (FMI 2.0 sec. 4.2.4, and the project's agreed semantics):
+
+1. ``fmi2Instantiate`` (logging on), ``fmi2SetupExperiment``,
+   ``fmi2EnterInitializationMode`` for every instance (configuration order);
+2. the configured start values;
+3. sweeps in the stepping order: each instance reads the current outputs of its
+   sources and sets its connected inputs; repeated until a sweep changes no value
+   (at least two sweeps, at most ``init_max_iterations``);
+4. ``fmi2ExitInitializationMode`` in the stepping order;
+5. the exchange buffer takes every connected output; the first sample (t0) is recorded.
+
+Each base step the execution asks the algorithm to step, then, at output points,
+reads the recorded variables and tells the observers.
+"""
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .algorithms import Algorithm, make_algorithm
+from .errors import SimulationError
+from .observers import Observer
+from .slaves import FMUSlave, InProcessSlave, Slave, value_dtype
+from .system import SystemDescription
+
+__all__ = ["Execution", "InstanceRuntime"]
+
+_log = logging.getLogger(__name__)
+
+
+def _kind(var_type: str) -> str:
+    return "real" if var_type == "Real" else "int"
+
+
+class InstanceRuntime:
+    """One instance as the algorithm sees it (see :mod:`cosim.algorithms`)."""
+
+    __slots__ = ("name", "slave", "multiple", "fetch", "publish", "do_step", "sources",
+                 "_macro_step", "_final_start", "_final_size")
+
+    def __init__(self, name: str, slave: Slave, multiple: int):
+        self.name = name
+        self.slave = slave
+        self.multiple = multiple
+        self.fetch: Callable[[], None] | None = None
+        self.publish: Callable[[], None] | None = None
+        self.do_step: Callable[[float, float], None] | None = None
+        self.sources: tuple[InstanceRuntime, ...] = ()
+        self._macro_step = 0.0
+        self._final_start = -1
+        self._final_size = 0.0
+
+    def step_size(self, k: int) -> float:
+        """Size (s) of this instance's step that starts at base step `k`."""
+        return self._final_size if k == self._final_start else self._macro_step
+
+
+def _chain(calls: Sequence[Callable[[], None]]) -> Callable[[], None] | None:
+    if not calls:
+        return None
+    if len(calls) == 1:
+        return calls[0]
+    calls = tuple(calls)
+
+    def run_all() -> None:
+        for call in calls:
+            call()
+
+    return run_all
+
+
+class Execution:
+    """Runs one co-simulation of a :class:`~cosim.system.SystemDescription`.
+
+    Use as a context manager, so that every instance is terminated and freed and the
+    extracted FMUs are deleted, whatever happens::
+
+        with Execution(system, observers=[recorder]) as execution:
+            execution.initialize()
+            execution.run()
+
+    Parameters
+    ----------
+    system : SystemDescription
+    observers : sequence of Observer
+    algorithm : Algorithm, optional
+        Defaults to the one named by ``system.algorithm``.
+    """
+
+    def __init__(self, system: SystemDescription, *, observers: Sequence[Observer] = (),
+                 algorithm: Algorithm | None = None):
+        self.system = system
+        self.observers = tuple(observers)
+        self.algorithm = algorithm if algorithm is not None else make_algorithm(system.algorithm)
+        self.step_index = 0
+        self.step_count = system.base_step_count
+        self.columns = system.recorded_variables()
+        self.initialized = False
+        self.finished = False
+        self.failed = False
+        self.slaves: dict[str, Slave] = {}
+        self._runtimes: list[InstanceRuntime] = []
+        self._tmpdir: str | None = None
+        self._opened = False
+        self._closed = False
+        self._notified_start = False
+        self._row = np.zeros(len(self.columns))
+        self._record_reads: list[tuple[Callable[[], None], np.ndarray, np.ndarray]] = []
+        self._exchange: dict[str, np.ndarray] = {}
+        self._inputs: list[np.ndarray] = []
+
+    # -- time ----------------------------------------------------------------------------
+    def time_at(self, k: int) -> float:
+        """t_k = t0 + k h, and exactly ``stop_time`` at the end of a shortened last step."""
+        if k >= self.step_count and self.system.shortened_last_step:
+            return self.system.stop_time
+        return self.system.start_time + k * self.system.step_size
+
+    @property
+    def time(self) -> float:
+        """The current communication point (s)."""
+        return self.time_at(self.step_index)
+
+    # -- life cycle --------------------------------------------------------------------
+    def __enter__(self) -> "Execution":
+        self.open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Extract each FMU once, create and instantiate every instance, plan the exchange."""
+        if self._opened:
+            return
+        self._opened = True
+        unzip_dirs: dict[Path, str] = {}
+        try:
+            for spec in self.system.instances:
+                if spec.fmu is not None:
+                    if spec.fmu not in unzip_dirs:
+                        from fmpy import extract
+
+                        if self._tmpdir is None:
+                            self._tmpdir = tempfile.mkdtemp(prefix="cosim-")
+                        target = Path(self._tmpdir, f"{len(unzip_dirs)}-{spec.fmu.stem}")
+                        unzip_dirs[spec.fmu] = str(extract(str(spec.fmu), unzipdir=str(target)))
+                    slave: Slave = FMUSlave(spec.name, spec.model, unzip_dirs[spec.fmu])
+                else:
+                    slave = InProcessSlave(spec.name, spec.model, spec.slave_class)
+                self.slaves[spec.name] = slave
+                slave.instantiate()
+        except SimulationError:
+            self.failed = True
+            raise
+        except (OSError, ValueError) as exc:
+            self.failed = True
+            raise SimulationError(f"cannot prepare the instances: {exc}") from exc
+        self._plan()
+
+    def _plan(self) -> None:
+        """Precompute value-reference arrays, buffers and bound calls (no dicts per step)."""
+        system = self.system
+        h = system.step_size
+        runtimes = {spec.name: InstanceRuntime(spec.name, self.slaves[spec.name], spec.step_multiple)
+                    for spec in system.instances}
+        # exchange buffer: the distinct connected outputs, contiguous per (instance, type)
+        published: dict[str, dict[str, list]] = {spec.name: {} for spec in system.instances}
+        for connection in system.connections:
+            var = system.variable(connection.source)
+            group = published[connection.source_instance].setdefault(var.type, [])
+            if var not in group:
+                group.append(var)
+        sizes = {"real": 0, "int": 0}
+        position: dict[str, tuple[str, int]] = {}
+        slices: dict[tuple[str, str], tuple[int, int]] = {}
+        for name, groups in published.items():
+            for var_type, variables in groups.items():
+                kind = _kind(var_type)
+                start = sizes[kind]
+                for offset, var in enumerate(variables):
+                    position[f"{name}.{var.name}"] = (kind, start + offset)
+                sizes[kind] = start + len(variables)
+                slices[(name, var_type)] = (start, sizes[kind])
+        self._exchange = {kind: np.zeros(size, dtype=value_dtype("Real" if kind == "real" else "Integer"))
+                          for kind, size in sizes.items()}
+        for name, groups in published.items():
+            slave = self.slaves[name]
+            getters = []
+            for var_type, variables in groups.items():
+                start, stop = slices[(name, var_type)]
+                view = self._exchange[_kind(var_type)][start:stop]
+                getters.append(slave.make_getter(var_type, [v.value_reference for v in variables], view))
+            runtimes[name].publish = _chain(getters)
+        # inputs: per (instance, type) one value array, one index array into the buffer
+        wanted: dict[str, dict[str, list]] = {spec.name: {} for spec in system.instances}
+        for connection in system.connections:
+            var = system.variable(connection.target)
+            wanted[connection.target_instance].setdefault(var.type, []).append(
+                (var.value_reference, position[connection.source]))
+        for name, groups in wanted.items():
+            slave = self.slaves[name]
+            calls = []
+            for var_type, pairs in groups.items():
+                kind = _kind(var_type)
+                values = np.zeros(len(pairs), dtype=value_dtype(var_type))
+                self._inputs.append(values)
+                indices = np.array([index for _, (_, index) in pairs], dtype=np.intp)
+                setter = slave.make_setter(var_type, [vr for vr, _ in pairs], values)
+                calls.append(_gather_then(self._exchange[kind], indices, values, setter))
+            runtimes[name].fetch = _chain(calls)
+            runtimes[name].sources = tuple(
+                runtimes[c.source_instance] for c in system.connections if c.target_instance == name)
+            runtimes[name].sources = tuple(dict.fromkeys(runtimes[name].sources))
+        # step sizes: M h, and the last step of each instance ends at stop_time
+        count = self.step_count
+        for spec in system.instances:
+            rt = runtimes[spec.name]
+            rt.do_step = rt.slave.make_stepper()
+            rt._macro_step = spec.step_multiple * h
+            rt._final_start = spec.step_multiple * ((count - 1) // spec.step_multiple)
+            ends_on_grid = (not system.shortened_last_step) and count % spec.step_multiple == 0
+            rt._final_size = (rt._macro_step if ends_on_grid
+                              else system.stop_time - (system.start_time + rt._final_start * h))
+        self._runtimes = [runtimes[spec.name] for spec in system.instances]
+        order = [runtimes[name] for name in system.resolved_order()]
+        self._order = order
+        self.algorithm.setup(self._runtimes, order)
+        # recording: per (instance, type) one getter into a scratch array, scattered into the row
+        reads: dict[tuple[str, str], list[tuple[int, int]]] = {}
+        for column, qualified in enumerate(self.columns):
+            var = system.variable(qualified)
+            reads.setdefault((qualified.split(".", 1)[0], var.type), []).append(
+                (var.value_reference, column))
+        for (name, var_type), pairs in reads.items():
+            scratch = np.zeros(len(pairs), dtype=value_dtype(var_type))
+            getter = self.slaves[name].make_getter(var_type, [vr for vr, _ in pairs], scratch)
+            self._record_reads.append((getter, scratch, np.array([c for _, c in pairs], dtype=np.intp)))
+
+    def initialize(self) -> None:
+        """Run the initialisation protocol (module docstring) and record the first sample."""
+        system = self.system
+        if not self._opened:
+            self.open()
+        try:
+            for spec in system.instances:
+                self.slaves[spec.name].setup_experiment(
+                    start_time=system.start_time, stop_time=system.stop_time, tolerance=system.tolerance)
+            for spec in system.instances:
+                self.slaves[spec.name].enter_initialization_mode()
+            for spec in system.instances:
+                if spec.parameters:
+                    self.slaves[spec.name].set_start_values(
+                        [(spec.model.variable(name), value) for name, value in spec.parameters])
+            self._propagate_initial_values()
+            for rt in self._order:
+                rt.slave.exit_initialization_mode()
+            for rt in self._runtimes:
+                if rt.publish is not None:
+                    rt.publish()
+        except SimulationError:
+            self.failed = True
+            raise
+        self.initialized = True
+        for observer in self.observers:
+            observer.started(columns=self.columns, sample_count=self._planned_samples(), system=system)
+        self._notified_start = True
+        self._record(0)
+
+    def _propagate_initial_values(self) -> None:
+        previous = None
+        for sweep in range(self.system.init_max_iterations + 1):
+            for rt in self._order:
+                for source in rt.sources:
+                    source.publish()
+                if rt.fetch is not None:
+                    rt.fetch()
+            snapshot = np.concatenate([self._exchange["real"], self._exchange["int"].astype(np.float64)])
+            if previous is not None and np.array_equal(snapshot, previous, equal_nan=True):
+                _log.debug("initialisation converged after %d sweeps", sweep + 1)
+                return
+            previous = snapshot
+        raise SimulationError(
+            f"initialisation: connected values still change after "
+            f"{self.system.init_max_iterations} sweeps (experiment.init_max_iterations); "
+            "is there an algebraic loop without a fixed point?", time=self.system.start_time)
+
+    def _planned_samples(self) -> int:
+        every = self.system.output_every
+        return 1 + self.step_count // every + (1 if self.step_count % every else 0)
+
+    def _record(self, k: int) -> None:
+        row = self._row
+        for getter, scratch, columns in self._record_reads:
+            getter()
+            row[columns] = scratch
+        time = self.time_at(k)
+        for observer in self.observers:
+            observer.sampled(k, time, row)
+
+    def step(self) -> bool:
+        """Take one base step; return False when the run has reached its stop time."""
+        if not self.initialized:
+            raise RuntimeError("initialize() first")
+        k = self.step_index
+        if k >= self.step_count:
+            return False
+        try:
+            self.algorithm.step(k, self.system.start_time + k * self.system.step_size)
+        except SimulationError:
+            self.failed = True
+            raise
+        self.step_index = k + 1
+        if self.step_index % self.system.output_every == 0 or self.step_index == self.step_count:
+            self._record(self.step_index)
+        if self.step_index == self.step_count:
+            self.finished = True
+        return not self.finished
+
+    def run(self) -> None:
+        """Step until the stop time (raises SimulationError on an FMU failure)."""
+        if not self.initialized:
+            self.initialize()
+        # the loop of :meth:`step`, inlined: it runs once per base step
+        algorithm_step = self.algorithm.step
+        start, h = self.system.start_time, self.system.step_size
+        every, count = self.system.output_every, self.step_count
+        k = self.step_index
+        try:
+            while k < count:
+                algorithm_step(k, start + k * h)
+                k += 1
+                self.step_index = k
+                if k % every == 0 or k == count:
+                    self._record(k)
+        except SimulationError:
+            self.failed = True
+            raise
+        self.finished = True
+
+    def close(self, error: BaseException | None = None) -> None:
+        """Tell the observers, terminate and free every instance, delete the extracted FMUs."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._notified_start:
+                for observer in self.observers:
+                    observer.finished(steps=self.step_index, completed=self.finished, error=error)
+        finally:
+            for name, slave in reversed(list(self.slaves.items())):
+                try:
+                    slave.close()
+                except Exception as exc:  # freeing must go on for the other instances
+                    _log.warning("instance '%s': freeing failed: %s", name, exc)
+            if self._tmpdir is not None:
+                shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+
+def _gather_then(buffer: np.ndarray, indices: np.ndarray, values: np.ndarray,
+                 setter: Callable[[], None]) -> Callable[[], None]:
+    """values[:] = buffer[indices]; then setter() -- one setReal (or setInteger, ...)."""
+    take = np.take
+
+    def fetch() -> None:
+        take(buffer, indices, out=values)
+        setter()
+
+    return fetch
