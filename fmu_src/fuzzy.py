@@ -24,6 +24,7 @@ import numpy as np
 __all__ = ["GaussianGrid", "FuzzyBasis", "FuzzyRule", "RuleTable", "linguistic_labels"]
 
 _NAMED_LABELS = {
+    2: ("N", "P"),
     3: ("N", "ZE", "P"),
     5: ("NB", "NS", "ZE", "PS", "PB"),
     7: ("NB", "NM", "NS", "ZE", "PS", "PM", "PB"),
@@ -45,7 +46,7 @@ def linguistic_labels(count: int) -> tuple[str, ...]:
     Returns
     -------
     tuple of str
-        3 sets: ``N ZE P``; 5 sets: ``NB NS ZE PS PB`` (the paper's); 7 sets:
+        2 sets: ``N P``; 3 sets: ``N ZE P``; 5 sets: ``NB NS ZE PS PB`` (the paper's); 7 sets:
         ``NB NM NS ZE PS PM PB``; any other count: the generic ``A1 ... A<count>``.
     """
     return _NAMED_LABELS.get(count, tuple(f"A{k + 1}" for k in range(count)))

@@ -29,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.linalg
+from scipy.linalg.blas import dger
 
 from .fuzzy import FuzzyBasis, GaussianGrid, RuleTable
 from .reference import ReferenceTrajectory
@@ -494,13 +495,24 @@ class RNFCController:
         self.R = params.r_value * np.eye(m)
         self.riccati = solve_riccati_like(self.A, self.B, self.Q, self.R, params.rho)
         self.P = self.riccati.P
-        # Rows 0..m-1 give s = B^T P e; rows m..2m-1 give Lambda^T e = alpha2 e_i + alpha1 e_i'.
-        error_map = np.zeros((2 * m, self.n))
-        error_map[:m] = self.B.T @ self.P
-        error_map[m + np.arange(m), 2 * np.arange(m)] = params.alpha2
-        error_map[m + np.arange(m), 2 * np.arange(m) + 1] = params.alpha1
-        self._error_map = error_map
-        self._inverse_r = 1.0 / params.r_value
+        n = self.n
+        positions, velocities = 2 * np.arange(m), 2 * np.arange(m) + 1
+        # Lambda^T e = alpha2 e_i + alpha1 e_i' (NOTES.md section 3).
+        self._lambda_map = np.zeros((m, n))
+        self._lambda_map[np.arange(m), positions] = params.alpha2
+        self._lambda_map[np.arange(m), velocities] = params.alpha1
+        # signals = [yd, dyd, ddyd, x] -> [e (2), s = B^T P e, u_r (25), yd'' + Lambda^T e - u_r]
+        to_error = np.zeros((n, 3 * m + n))
+        to_error[positions, np.arange(m)] = 1.0
+        to_error[velocities, m + np.arange(m)] = 1.0
+        to_error[:, 3 * m:] = -np.eye(n)
+        to_sliding = self.B.T @ self.P @ to_error
+        to_robust = -to_sliding / params.r_value
+        to_ddyd = np.zeros((m, 3 * m + n))
+        to_ddyd[:, 2 * m:3 * m] = np.eye(m)
+        self._signal_map = np.vstack([to_error, to_sliding, to_robust,
+                                      to_ddyd + self._lambda_map @ to_error - to_robust])
+        self._signals = np.empty(3 * m + n)
 
         N = self.n_rules
         rows = self.layout.rows
@@ -518,10 +530,12 @@ class RNFCController:
         # Per-step scratch buffers.
         self._xi = np.empty(N)
         self._estimates = np.empty(rows)
-        self._error = np.empty(self.n)
-        self._error_terms = np.empty(2 * m)
         self._rate_coefficients = np.empty(rows)
-        self._increment = np.empty((rows, N))
+        self._parameters_transposed = self._parameters.T
+        probe = dger(0.0, np.zeros(N), np.zeros(rows), a=self._parameters_transposed,
+                     overwrite_a=1)
+        if not np.shares_memory(probe, self._parameters):
+            raise RuntimeError("scipy.linalg.blas.dger did not update in place; the parameter update would be lost")
         self._row_sq = np.empty(2 * m)
 
     # ----------------------------------------------------------- parameters
@@ -641,36 +655,44 @@ class RNFCController:
             yd, dyd, ddyd = self.reference.evaluate(t)
         else:
             yd, dyd, ddyd = self._check_reference(reference)
-        m = self.m
-        error = self._error
-        np.subtract(yd, x[0::2], out=error[0::2])  # (2)
-        np.subtract(dyd, x[1::2], out=error[1::2])
-        np.dot(self._error_map, error, out=self._error_terms)
-        sliding = self._error_terms[:m].copy()  # s = B^T P e
-        robust_term = sliding * -self._inverse_r  # (25)
+        m, n = self.m, self.n
+        signals = self._signals
+        signals[:m] = yd
+        signals[m:2 * m] = dyd
+        signals[2 * m:3 * m] = ddyd
+        signals[3 * m:] = x
+        # One matvec gives e (2), s = B^T P e, u_r (25) and yd'' + Lambda^T e - u_r.
+        linear = self._signal_map @ signals
+        error = linear[:n]
+        sliding = linear[n:n + m]
+        robust_term = linear[n + m:n + 2 * m]
 
         xi = self.basis.evaluate(x, out=self._xi)
-        estimates = np.dot(self._parameters, xi, out=self._estimates)
-        f_hat = estimates[:m].copy()
-        phi_xi = estimates[m:2 * m]
-        g_hat = estimates[2 * m:].reshape(m, m).copy()
-        rhs = ddyd - f_hat + self._error_terms[m:] - robust_term
+        estimates = self._parameters @ xi
+        f_hat = estimates[:m]
+        g_hat = estimates[2 * m:].reshape(m, m)
+        rhs = linear[n + 2 * m:] - f_hat  # bracket of (15), (20)
         if m == 2:
-            a, b, c, d = g_hat.ravel().tolist()
-            det = a * d - b * c
+            a, b, c, d = estimates[2 * m:].tolist()
             r0, r1 = rhs.tolist()
             s0, s1 = robust_term.tolist()
-            u_indirect = np.array([(d * r0 - b * r1) / det, (a * r1 - c * r0) / det])  # (15)
-            u_direct = phi_xi - np.array([(d * s0 - b * s1) / det, (a * s1 - c * s0) / det])  # (16)
+            p0, p1 = estimates[m:2 * m].tolist()
+            det = a * d - b * c
+            ui0, ui1 = (d * r0 - b * r1) / det, (a * r1 - c * r0) / det  # (15)
+            ud0, ud1 = p0 - (d * s0 - b * s1) / det, p1 - (a * s1 - c * s0) / det  # (16)
+            lam = self.params.lam
+            u_indirect = np.array((ui0, ui1))
+            u_direct = np.array((ud0, ud1))
+            u = np.array((lam * ud0 + (1.0 - lam) * ui0, lam * ud1 + (1.0 - lam) * ui1))  # (17)
         else:
             solved = np.linalg.solve(g_hat, np.column_stack([rhs, robust_term]))
             u_indirect = solved[:, 0]
-            u_direct = phi_xi - solved[:, 1]
-        lam = self.params.lam
-        u = lam * u_direct + (1.0 - lam) * u_indirect  # (17)
+            u_direct = estimates[m:2 * m] - solved[:, 1]
+            lam = self.params.lam
+            u = lam * u_direct + (1.0 - lam) * u_indirect  # (17)
         return ControlOutput(u=u, u_direct=u_direct, u_indirect=u_indirect, robust_term=robust_term,
-                             error=error.copy(), yd=np.array(yd, dtype=float), dyd=np.array(dyd, dtype=float),
-                             ddyd=np.array(ddyd, dtype=float), f_hat=f_hat, g_hat=g_hat, sliding=sliding)
+                             error=error, yd=signals[:m].copy(), dyd=signals[m:2 * m].copy(),
+                             ddyd=signals[2 * m:3 * m].copy(), f_hat=f_hat, g_hat=g_hat, sliding=sliding)
 
     def _check_reference(self, reference):
         if len(reference) != 3:
@@ -729,10 +751,9 @@ class RNFCController:
             raise FloatingPointError(f"t = {t!r}: non-finite control u = {out.u.tolist()}; state kept")
         if self.params.adaptation:
             coefficients = self._rate_coefficients_of(out)
-            coefficients *= h  # explicit Euler
-            increment = self._increment
-            np.multiply(coefficients[:, None], self._xi[None, :], out=increment)
-            np.add(self._parameters, increment, out=self._parameters)
+            # Explicit Euler, parameters += h c xi^T: a BLAS rank-1 update in place
+            # (dger on the Fortran-ordered transpose of the C-ordered matrix).
+            dger(h, self._xi, coefficients, a=self._parameters_transposed, overwrite_a=1)
             self._project()
         error_positions = out.error[0::2]
         self.ise += h * error_positions * error_positions
@@ -798,7 +819,7 @@ class RNFCController:
         """
         out = self.control(t, x, reference=reference)
         m = self.m
-        rhs = out.ddyd - out.f_hat + self._error_map[m:] @ out.error - out.robust_term
+        rhs = out.ddyd - out.f_hat + self._lambda_map @ out.error - out.robust_term
         return decoupled_indirect_control(out.g_hat, rhs, max_condition=max_condition)
 
     # ---------------------------------------------------------- diagnostics
