@@ -21,6 +21,7 @@ import os
 import sys
 import tempfile
 import zipfile
+from xml.etree import ElementTree
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -197,6 +198,18 @@ def read_model_info(path: Path, *, source: str | None = None, key: str | None = 
         if "modelDescription.xml" not in archive.namelist():
             raise ConfigError(f"'{path}' is not an FMU (no modelDescription.xml)",
                               source=source, key=key)
+        try:
+            root = ElementTree.fromstring(archive.read("modelDescription.xml"))
+        except ElementTree.ParseError as exc:
+            raise ConfigError(f"'{path}' is not an FMU (modelDescription.xml: {exc})",
+                              source=source, key=key) from None
+    version = root.get("fmiVersion")
+    if version != "2.0":
+        raise ConfigError(f"'{path}' is an FMI {version} FMU; the master needs FMI 2.0",
+                          source=source, key=key)
+    if root.find("CoSimulation") is None:
+        raise ConfigError(f"'{path}' does not support co-simulation (model exchange only); "
+                          "the master needs an FMI 2.0 co-simulation FMU", source=source, key=key)
     try:
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # fmpy raises plain Exception for many malformed files
@@ -531,6 +544,18 @@ class SystemDescription:
         instances = tuple(dataclasses.replace(spec, parameters=tuple(updated[spec.name].items()))
                           for spec in self.instances)
         return dataclasses.replace(self, instances=instances)
+
+    def with_fmu(self, instance: str, path: str | os.PathLike) -> "SystemDescription":
+        """A copy in which `instance` runs the FMU at `path` (model description re-read).
+
+        Useful when the FMUs were built somewhere else than the configuration says.
+        """
+        spec = self.instance(instance)
+        fmu = Path(path).resolve()
+        model = read_model_info(fmu, source=self.source, key=f"instances.{instance}.fmu")
+        changed = dataclasses.replace(spec, fmu=fmu, model=model, slave_class=None, python=None)
+        return dataclasses.replace(self, instances=tuple(changed if s.name == instance else s
+                                                         for s in self.instances))
 
     def parameter_values(self) -> dict[str, Any]:
         """All configured start values as ``{"instance.variable": value}``."""

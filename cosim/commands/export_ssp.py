@@ -1,12 +1,30 @@
-"""Placeholder: this sub-command is not implemented yet."""
-HELP = "(not implemented yet)"
+"""``rnfc-cosim export-ssp CONFIG OUT.ssp``: write the system as an SSP 1.0 package."""
+from __future__ import annotations
+
+import argparse
+import logging
+
+HELP = "export a TOML system description as an SSP 1.0 package (SystemStructure.ssd + FMUs)"
+
+_log = logging.getLogger("cosim.export_ssp")
 
 
-def configure(parser):
-    pass
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", metavar="CONFIG", help="TOML system description")
+    parser.add_argument("out", metavar="OUT.ssp", help="the SSP package to write")
+    parser.add_argument("--set", dest="assignments", action="append", default=[],
+                        metavar="INSTANCE.VARIABLE=VALUE",
+                        help="start value of a parameter or input (repeatable)")
 
 
-def main(args):
-    import sys
-    print("rnfc-cosim: this command is not implemented yet", file=sys.stderr)
-    return 2
+def main(args: argparse.Namespace) -> int:
+    from .. import load_system
+    from ..ssp import export_ssp
+    from .run import parse_assignments
+
+    system = load_system(args.config)
+    if args.assignments:
+        system = system.with_parameters(parse_assignments(args.assignments), key="--set")
+    path = export_ssp(system, args.out)
+    _log.info("wrote %s", path)
+    return 0

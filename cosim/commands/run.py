@@ -1,12 +1,70 @@
-"""Placeholder: this sub-command is not implemented yet."""
-HELP = "(not implemented yet)"
+"""``rnfc-cosim run CONFIG``: co-simulate a system description, write result.csv and run.json."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+HELP = "co-simulate the FMUs of a TOML system description; write result.csv and run.json"
+
+_log = logging.getLogger("cosim.run")
 
 
-def configure(parser):
-    pass
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", metavar="CONFIG", help="TOML system description")
+    parser.add_argument("--set", dest="assignments", action="append", default=[],
+                        metavar="INSTANCE.VARIABLE=VALUE",
+                        help="start value of a parameter or input (repeatable)")
+    parser.add_argument("--step-size", type=float, metavar="H", help="base communication step h (s)")
+    parser.add_argument("--stop-time", type=float, metavar="T", help="stop time (s)")
+    parser.add_argument("--output-interval", type=float, metavar="DT",
+                        help="recording interval (s), a multiple of h")
+    parser.add_argument("--algorithm", choices=("jacobi", "gauss-seidel"), help="coupling algorithm")
+    parser.add_argument("--out", metavar="DIR", default=None,
+                        help="output directory (default: results/<config name>)")
 
 
-def main(args):
-    import sys
-    print("rnfc-cosim: this command is not implemented yet", file=sys.stderr)
-    return 2
+def parse_assignments(assignments: list[str]) -> dict[str, str]:
+    """``["a.b=1", ...]`` -> ``{"a.b": "1"}``; UsageError for an item without '='."""
+    from ..errors import UsageError
+
+    values: dict[str, str] = {}
+    for item in assignments:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise UsageError(f"--set {item!r}: expected INSTANCE.VARIABLE=VALUE")
+        values[name.strip()] = value
+    return values
+
+
+def apply_overrides(system, args):
+    """The system with the command line's --set and experiment options applied."""
+    if args.assignments:
+        system = system.with_parameters(parse_assignments(args.assignments), key="--set")
+    changes = {}
+    for option, field in (("step_size", "step_size"), ("stop_time", "stop_time"),
+                          ("output_interval", "output_interval"), ("algorithm", "algorithm")):
+        value = getattr(args, option)
+        if value is not None:
+            changes[field] = value
+    if "step_size" in changes and "output_interval" not in changes and system.output_interval is not None:
+        # keep the file's output interval when it is still a multiple of the new h
+        pass
+    return system.replace(**changes) if changes else system
+
+
+def main(args: argparse.Namespace) -> int:
+    from .. import load_system, run_to_directory
+
+    system = apply_overrides(load_system(args.config), args)
+    out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
+    result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
+    if result.completed:
+        _log.info("completed %d steps in %.3f s; wrote %s", result.steps, result.wall_time, out)
+        return 0
+    print(f"rnfc-cosim run: simulation failed: {result.error}", file=sys.stderr)
+    print(f"rnfc-cosim run: partial results ({len(result.data)} samples, up to t = "
+          f"{result.data['time'][-1] if len(result.data) else float('nan'):.9g} s) in {out}",
+          file=sys.stderr)
+    return 1

@@ -1,0 +1,141 @@
+"""Export a system description as an SSP 1.0 package (``.ssp``).
+
+The package holds ``SystemStructure.ssd`` and each FMU once under ``resources/``.
+The SSD has one ``Component`` per instance with a ``Connector`` for every input,
+output and parameter of its FMU, the instance's start values as an inline
+parameter set, the connections, and the start and stop times as
+``DefaultExperiment``.  SSP 1.0 has no place for a master's step sizes, so the
+base step, the step multiples, the algorithm and the order go into an
+``Annotation`` of type ``org.rnfc-cosim.master`` that other tools may ignore.
+"""
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+from .errors import ConfigError
+from .results import atomic_write_bytes
+from .system import SystemDescription
+
+__all__ = ["export_ssp", "ANNOTATION_TYPE"]
+
+SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
+SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
+SSV = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
+COSIM = "urn:rnfc-cosim:master"
+ANNOTATION_TYPE = "org.rnfc-cosim.master"
+
+for prefix, uri in (("ssd", SSD), ("ssc", SSC), ("ssv", SSV), ("cosim", COSIM)):
+    ET.register_namespace(prefix, uri)
+
+_CONNECTOR_KINDS = {"input": "input", "output": "output", "parameter": "parameter",
+                    "calculatedParameter": "calculatedParameter"}
+
+
+def _q(namespace: str, tag: str) -> str:
+    return f"{{{namespace}}}{tag}"
+
+
+def _format(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> ET.Element:
+    root = ET.Element(_q(SSD, "SystemStructureDescription"), {"version": "1.0", "name": name})
+    ssd_system = ET.SubElement(root, _q(SSD, "System"), {"name": name})
+    elements = ET.SubElement(ssd_system, _q(SSD, "Elements"))
+    for spec in system.instances:
+        component = ET.SubElement(elements, _q(SSD, "Component"), {
+            "name": spec.name, "type": "application/x-fmu-sharedlibrary", "source": sources[spec.name]})
+        connectors = ET.SubElement(component, _q(SSD, "Connectors"))
+        for var in spec.model.variables:
+            kind = _CONNECTOR_KINDS.get(var.causality)
+            if kind is None:
+                continue
+            connector = ET.SubElement(connectors, _q(SSD, "Connector"), {"name": var.name, "kind": kind})
+            type_attributes = {"unit": var.unit} if var.type == "Real" and var.unit else {}
+            ET.SubElement(connector, _q(SSC, var.type if var.type != "Enumeration" else "Integer"),
+                          type_attributes)
+        if spec.parameters:
+            bindings = ET.SubElement(component, _q(SSD, "ParameterBindings"))
+            binding = ET.SubElement(bindings, _q(SSD, "ParameterBinding"))
+            values = ET.SubElement(binding, _q(SSD, "ParameterValues"))
+            parameter_set = ET.SubElement(values, _q(SSV, "ParameterSet"),
+                                          {"version": "1.0", "name": f"{spec.name}-parameters"})
+            parameters = ET.SubElement(parameter_set, _q(SSV, "Parameters"))
+            for var_name, value in spec.parameters:
+                var = spec.model.variable(var_name)
+                parameter = ET.SubElement(parameters, _q(SSV, "Parameter"), {"name": var_name})
+                ssv_type = var.type if var.type != "Enumeration" else "Integer"
+                ET.SubElement(parameter, _q(SSV, ssv_type), {"value": _format(value)})
+    if system.connections:
+        connections = ET.SubElement(ssd_system, _q(SSD, "Connections"))
+        for connection in system.connections:
+            ET.SubElement(connections, _q(SSD, "Connection"), {
+                "startElement": connection.source_instance, "startConnector": connection.source_variable,
+                "endElement": connection.target_instance, "endConnector": connection.target_variable})
+    annotations = ET.SubElement(ssd_system, _q(SSD, "Annotations"))
+    annotation = ET.SubElement(annotations, _q(SSC, "Annotation"), {"type": ANNOTATION_TYPE})
+    master = ET.SubElement(annotation, _q(COSIM, "Master"), {
+        "stepSize": repr(float(system.step_size)),
+        "outputInterval": repr(float(system.effective_output_interval)),
+        "algorithm": system.algorithm, "order": " ".join(system.resolved_order()),
+        "initMaxIterations": str(system.init_max_iterations)})
+    for spec in system.instances:
+        ET.SubElement(master, _q(COSIM, "Instance"),
+                      {"name": spec.name, "stepMultiple": str(spec.step_multiple)})
+    ET.SubElement(root, _q(SSD, "DefaultExperiment"), {
+        "startTime": repr(float(system.start_time)), "stopTime": repr(float(system.stop_time))})
+    return root
+
+
+def export_ssp(system: SystemDescription, out_path: str | Path, *, name: str | None = None) -> Path:
+    """Write `system` as an SSP 1.0 package at `out_path` (atomically).
+
+    Parameters
+    ----------
+    system : SystemDescription
+        Every instance must come from an FMU file (in-process slaves have no FMU to ship).
+    out_path : path
+        The ``.ssp`` file.
+    name : str, optional
+        The system's name; defaults to the file's stem.
+
+    Returns
+    -------
+    Path
+        `out_path`.
+    """
+    out = Path(out_path)
+    for spec in system.instances:
+        if spec.fmu is None:
+            raise ConfigError(f"instance '{spec.name}' is an in-process Python slave; an SSP package "
+                              "can only hold FMU files", source=system.source, key=f"instances.{spec.name}")
+    sources: dict[str, str] = {}
+    archive_names: dict[Path, str] = {}
+    used: set[str] = set()
+    for spec in system.instances:
+        if spec.fmu not in archive_names:
+            candidate, counter = spec.fmu.name, 1
+            while candidate in used:  # two different FMUs with the same file name
+                counter += 1
+                candidate = f"{spec.fmu.stem}-{counter}{spec.fmu.suffix}"
+            used.add(candidate)
+            archive_names[spec.fmu] = f"resources/{candidate}"
+        sources[spec.name] = archive_names[spec.fmu]
+    tree = _ssd_tree(system, sources, name or out.stem)
+    ET.indent(tree)
+    ssd_bytes = ET.tostring(tree, encoding="UTF-8", xml_declaration=True)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("SystemStructure.ssd", ssd_bytes)
+        for fmu_path, archive_name in archive_names.items():
+            archive.write(fmu_path, archive_name)
+    atomic_write_bytes(out, buffer.getvalue())
+    return out
