@@ -512,7 +512,6 @@ class RNFCController:
         to_ddyd[:, 2 * m:3 * m] = np.eye(m)
         self._signal_map = np.vstack([to_error, to_sliding, to_robust,
                                       to_ddyd + self._lambda_map @ to_error - to_robust])
-        self._signals = np.empty(3 * m + n)
 
         N = self.n_rules
         rows = self.layout.rows
@@ -523,6 +522,7 @@ class RNFCController:
         self._w_lower = np.where(diagonal, params.g_min, -params.w_offdiag_max)[:, None] * np.ones(N)
         self._w_upper = np.where(diagonal, params.g_max, params.w_offdiag_max)[:, None] * np.ones(N)
         self._row_bound_sq = np.concatenate([np.full(m, params.theta_max ** 2), np.full(m, params.phi_max ** 2)])
+        self._smallest_row_bound_sq = float(self._row_bound_sq.min())
         self.ise = np.zeros(m)
         self.n_steps = 0
         self._last_x: np.ndarray | None = None
@@ -656,11 +656,7 @@ class RNFCController:
         else:
             yd, dyd, ddyd = self._check_reference(reference)
         m, n = self.m, self.n
-        signals = self._signals
-        signals[:m] = yd
-        signals[m:2 * m] = dyd
-        signals[2 * m:3 * m] = ddyd
-        signals[3 * m:] = x
+        signals = np.concatenate((yd, dyd, ddyd, x))
         # One matvec gives e (2), s = B^T P e, u_r (25) and yd'' + Lambda^T e - u_r.
         linear = self._signal_map @ signals
         error = linear[:n]
@@ -691,8 +687,8 @@ class RNFCController:
             lam = self.params.lam
             u = lam * u_direct + (1.0 - lam) * u_indirect  # (17)
         return ControlOutput(u=u, u_direct=u_direct, u_indirect=u_indirect, robust_term=robust_term,
-                             error=error, yd=signals[:m].copy(), dyd=signals[m:2 * m].copy(),
-                             ddyd=signals[2 * m:3 * m].copy(), f_hat=f_hat, g_hat=g_hat, sliding=sliding)
+                             error=error, yd=signals[:m], dyd=signals[m:2 * m], ddyd=signals[2 * m:3 * m],
+                             f_hat=f_hat, g_hat=g_hat, sliding=sliding)
 
     def _check_reference(self, reference):
         if len(reference) != 3:
@@ -708,6 +704,15 @@ class RNFCController:
         m = self.m
         p = self.params
         coefficients = self._rate_coefficients
+        if m == 2:
+            s0, s1 = out.sliding.tolist()
+            a, b, c, d = out.g_hat.ravel().tolist()
+            u0, u1 = out.u_indirect.tolist()
+            coefficients[:] = (-p.beta * s0, -p.beta * s1,  # (27)
+                               p.alpha * (a * s0 + c * s1), p.alpha * (b * s0 + d * s1),  # (26), (G_hat^T s)_i
+                               -p.gamma * s0 * u0, -p.gamma * s0 * u1,  # (28)
+                               -p.gamma * s1 * u0, -p.gamma * s1 * u1)
+            return coefficients
         s = out.sliding
         np.multiply(s, -p.beta, out=coefficients[:m])  # (27)
         np.dot(out.g_hat.T, s, out=coefficients[m:2 * m])  # K = B G_hat: k_i^T P e = (G_hat^T s)_i
@@ -755,8 +760,9 @@ class RNFCController:
             # (dger on the Fortran-ordered transpose of the C-ordered matrix).
             dger(h, self._xi, coefficients, a=self._parameters_transposed, overwrite_a=1)
             self._project()
-        error_positions = out.error[0::2]
-        self.ise += h * error_positions * error_positions
+        ise = self.ise
+        for i, e_i in enumerate(out.error[0::2].tolist()):  # m terms, not rules
+            ise[i] += h * e_i * e_i
         self._last_x = x.copy()
         self.n_steps += 1
         return out
@@ -766,10 +772,11 @@ class RNFCController:
         m = self.m
         rows = self._parameters[:2 * m]
         np.einsum("ij,ij->i", rows, rows, out=self._row_sq)
-        outside = self._row_sq > self._row_bound_sq
-        if outside.any():
-            scale = np.sqrt(self._row_bound_sq[outside] / self._row_sq[outside])
-            rows[outside] *= scale[:, None]
+        if max(self._row_sq.tolist()) > self._smallest_row_bound_sq:
+            outside = self._row_sq > self._row_bound_sq
+            if outside.any():
+                scale = np.sqrt(self._row_bound_sq[outside] / self._row_sq[outside])
+                rows[outside] *= scale[:, None]
         np.maximum(self._w_flat, self._w_lower, out=self._w_flat)
         np.minimum(self._w_flat, self._w_upper, out=self._w_flat)
 
