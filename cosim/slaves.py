@@ -22,7 +22,9 @@ instance, the FMI function, the status and the instance's recent log lines.
 from __future__ import annotations
 
 import ctypes
+import itertools
 import logging
+import weakref
 from collections import deque
 from typing import Any, Callable, Sequence
 
@@ -126,6 +128,36 @@ class Slave:
 # FMU through fmpy
 # ----------------------------------------------------------------------------------------
 
+# fmpy's native log proxy (which formats the FMU's printf-style arguments) keeps ONE static
+# pointer to the Python logger last registered, for every FMU in the process.  So all our
+# instances share one logger function that is created once and never freed (a freed ctypes
+# callback would leave that pointer dangling), and it dispatches on the component
+# environment: a token per instance, set in the callbacks structure.
+_LOG_TARGETS: "weakref.WeakValueDictionary[int, Slave]" = weakref.WeakValueDictionary()
+_LOG_TOKENS = itertools.count(1)
+_SHARED_LOGGER: list = []
+
+
+def _dispatch_log(environment, instance_name, status, category, message) -> None:
+    text = (message or b"").decode("utf-8", "replace")
+    category_text = (category or b"").decode("utf-8", "replace")
+    slave = _LOG_TARGETS.get(environment or 0)
+    if slave is not None:
+        slave._log(int(status), category_text, text)
+    else:
+        name = (instance_name or b"?").decode("utf-8", "replace")
+        level = _LOG_LEVELS[status] if 0 <= status < len(_LOG_LEVELS) else logging.ERROR
+        logging.getLogger(f"cosim.fmu.{name}").log(level, "[%s] %s", _status_name(status).upper(), text)
+
+
+def _shared_logger():
+    if not _SHARED_LOGGER:
+        from fmpy.fmi2 import fmi2CallbackLoggerTYPE
+
+        _SHARED_LOGGER.append(fmi2CallbackLoggerTYPE(_dispatch_log))
+    return _SHARED_LOGGER[0]
+
+
 _GETTERS = {"Real": "fmi2GetReal", "Integer": "fmi2GetInteger", "Enumeration": "fmi2GetInteger",
             "Boolean": "fmi2GetBoolean", "String": "fmi2GetString"}
 _SETTERS = {"Real": "fmi2SetReal", "Integer": "fmi2SetInteger", "Enumeration": "fmi2SetInteger",
@@ -158,22 +190,19 @@ class FMUSlave(Slave):
         self._functions = self._fmu._functions
         self._component = None
         self._callbacks = None
-        self._logger_function = None  # keeps the ctypes callback alive
 
     def _make_callbacks(self):
         from fmpy import calloc, free
         from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+                               fmi2CallbackFunctions)
 
-        def logger(_environment, _instance_name, status, category, message):
-            self._log(int(status), (category or b"").decode("utf-8", "replace"),
-                      (message or b"").decode("utf-8", "replace"))
-
+        token = next(_LOG_TOKENS)
+        _LOG_TARGETS[token] = self
         callbacks = fmi2CallbackFunctions()
-        self._logger_function = fmi2CallbackLoggerTYPE(logger)
-        callbacks.logger = self._logger_function
+        callbacks.logger = _shared_logger()
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        callbacks.componentEnvironment = token
         try:
             # fmpy's native proxy formats the variadic arguments of the FMU's printf-style message
             from fmpy.logging import addLoggerProxy

@@ -1,0 +1,309 @@
+"""The master on FMUs that are not ours (pythonfmu Lag and Gain built in the test).
+
+Expected traces come from a few lines below that apply the agreed co-simulation
+semantics (FMU_SRC_API.md) to the Lag's exact update; the master must reproduce them
+for Jacobi, Gauss-Seidel and a multi-rate set-up.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cosim
+from cosim.cli import main as cli_main
+from cosim.errors import FMICallError
+from cosim.observers import Observer
+from cosim.results import read_csv
+from cosim.system import system_from_dict
+
+from master_fixtures import build_fmu, import_slave, lag_step
+
+pytestmark = pytest.mark.fmu
+
+A, X0, K_GAIN, H = 2.0, 1.0, -3.0, 0.01
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("generic_fmus")
+    return {
+        "lag": build_fmu("Lag", directory / "lag", module_name="cosim_runtest_lag"),
+        "gain": build_fmu("Gain", directory / "gain", module_name="cosim_runtest_gain"),
+        "fixed_lag": build_fmu("Lag", directory / "fixed", module_name="cosim_runtest_fixedlag",
+                               variable_step=False),
+    }
+
+
+def loop_system(fmus, *, algorithm="jacobi", order=None, lag_multiple=1, gain_multiple=1,
+                stop_time=0.5, lag_fmu="lag", lag_parameters=None, output_interval=None):
+    experiment = {"stop_time": stop_time, "step_size": H, "algorithm": algorithm}
+    if order is not None:
+        experiment["order"] = order
+    if output_interval is not None:
+        experiment["output_interval"] = output_interval
+    return system_from_dict({
+        "experiment": experiment,
+        "instances": {
+            "lag": {"fmu": str(fmus[lag_fmu]), "step_multiple": lag_multiple,
+                    "parameters": {"a": A, "x0": X0, **(lag_parameters or {})}},
+            "gain": {"fmu": str(fmus["gain"]), "step_multiple": gain_multiple,
+                     "parameters": {"k": K_GAIN}},
+        },
+        "connections": [{"from": "lag.x", "to": "gain.u"}, {"from": "gain.y", "to": "lag.u"}],
+    }, source="test")
+
+
+def expected_loop(*, algorithm, order=("lag", "gain"), lag_multiple=1, gain_multiple=1, steps):
+    """lag.x and gain.y after each base step under the agreed semantics (time t0 + k h)."""
+    x = X0
+    gain_u = X0                 # initialisation: gain.u <- lag.x, lag.u <- gain.y
+    lag_u = K_GAIN * gain_u
+    x_buffer, y_buffer = x, K_GAIN * gain_u
+    xs, ys = [x], [K_GAIN * gain_u]
+    for k in range(steps):
+        if algorithm == "jacobi":
+            if k % lag_multiple == 0:
+                lag_u = y_buffer
+            if k % gain_multiple == 0:
+                gain_u = x_buffer
+            if k % lag_multiple == 0:
+                x = lag_step(x, lag_u, A, lag_multiple * H)
+            if (k + 1) % lag_multiple == 0:
+                x_buffer = x
+            if (k + 1) % gain_multiple == 0:
+                y_buffer = K_GAIN * gain_u
+        else:
+            for name in order:
+                if name == "gain" and k % gain_multiple == 0:
+                    gain_u = x_buffer
+                    y_buffer = K_GAIN * gain_u
+                if name == "lag" and k % lag_multiple == 0:
+                    lag_u = y_buffer
+                    x = lag_step(x, lag_u, A, lag_multiple * H)
+                    x_buffer = x
+        xs.append(x)
+        ys.append(K_GAIN * gain_u)
+    return np.array(xs), np.array(ys)
+
+
+@pytest.mark.parametrize("algorithm, order", [("jacobi", None), ("gauss-seidel", ["lag", "gain"]),
+                                              ("gauss-seidel", ["gain", "lag"])])
+def test_generic_fmus_follow_the_semantics(fmus, algorithm, order):
+    result = cosim.simulate(loop_system(fmus, algorithm=algorithm, order=order))
+    assert result.completed and result.error is None and result.steps == 50
+    np.testing.assert_allclose(result["time"], 0.0 + np.arange(51) * H, rtol=0, atol=0)
+    xs, ys = expected_loop(algorithm=algorithm, order=order or ("lag", "gain"), steps=50)
+    np.testing.assert_allclose(result["lag.x"], xs, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(result["gain.y"], ys, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(result["gain.steps"], np.arange(51))
+
+
+def test_jacobi_and_gauss_seidel_differ(fmus):
+    jacobi = cosim.simulate(loop_system(fmus, algorithm="jacobi"))
+    seidel = cosim.simulate(loop_system(fmus, algorithm="gauss-seidel", order=["gain", "lag"]))
+    assert np.max(np.abs(jacobi["lag.x"] - seidel["lag.x"])) > 1e-3
+
+
+@pytest.mark.parametrize("algorithm", ["jacobi", "gauss-seidel"])
+def test_multi_rate(fmus, algorithm):
+    system = loop_system(fmus, algorithm=algorithm, order=["gain", "lag"], gain_multiple=4, stop_time=0.48)
+    result = cosim.simulate(system)
+    assert result.completed and result.steps == 48
+    xs, ys = expected_loop(algorithm=algorithm, order=("gain", "lag"), gain_multiple=4, steps=48)
+    np.testing.assert_allclose(result["lag.x"], xs, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(result["gain.y"], ys, rtol=1e-13, atol=1e-15)
+    # the gain stepped every 4th base step only
+    np.testing.assert_array_equal(result["gain.steps"], np.ceil(np.arange(49) / 4))
+
+
+def test_in_process_slave_matches_the_fmu(fmus, tmp_path):
+    lag_class = import_slave("Lag", tmp_path, module_name="cosim_runtest_lag_inproc")
+    gain_class = import_slave("Gain", tmp_path, module_name="cosim_runtest_gain_inproc")
+    from cosim.system import InstanceSpec, model_info_from_slave_class
+    import dataclasses
+
+    system = loop_system(fmus, algorithm="gauss-seidel", order=["gain", "lag"])
+    instances = tuple(dataclasses.replace(spec, fmu=None, slave_class=cls,
+                                          model=model_info_from_slave_class(cls))
+                      for spec, cls in zip(system.instances, (lag_class, gain_class)))
+    in_process = cosim.simulate(system.replace(instances=instances))
+    via_fmu = cosim.simulate(system)
+    assert isinstance(instances[0], InstanceSpec)
+    for name in ("lag.x", "gain.y", "gain.steps"):
+        np.testing.assert_array_equal(in_process[name], via_fmu[name])
+
+
+def test_output_interval_and_shortened_last_step(fmus):
+    system = loop_system(fmus, stop_time=0.105, output_interval=0.03)
+    result = cosim.simulate(system)
+    assert result.completed and result.steps == 11
+    # samples at t0, every 3 steps, and at the (shortened) end
+    np.testing.assert_allclose(result["time"], [0.0, 0.03, 0.06, 0.09, 0.105], rtol=0, atol=1e-15)
+    xs, _ = expected_loop(algorithm="jacobi", steps=10)
+    # the final step has size 0.005: apply it to the expected value after 10 steps
+    y_buffer_after_10 = K_GAIN * expected_loop(algorithm="jacobi", steps=9)[0][-1]
+    x_end = lag_step(xs[-1], y_buffer_after_10, A, 0.105 - (0.0 + 10 * H))
+    assert result["lag.x"][-1] == pytest.approx(x_end, rel=1e-13)
+
+
+def test_fixed_step_fmu_refuses_a_shortened_step(fmus, tmp_path, capsys):
+    with pytest.raises(cosim.ConfigError if hasattr(cosim, "ConfigError") else ValueError,
+                       match="canHandleVariableCommunicationStepSize=false"):
+        loop_system(fmus, lag_fmu="fixed_lag", stop_time=0.105)
+    assert loop_system(fmus, lag_fmu="fixed_lag", stop_time=0.1).base_step_count == 10
+
+
+def write_toml(tmp_path, fmus, *, extra_lag="", stop_time=0.5, step_size=H):
+    text = textwrap.dedent(f'''
+        [experiment]
+        stop_time = {stop_time}
+        step_size = {step_size}
+        algorithm = "gauss-seidel"
+
+        [instances.lag]
+        fmu = "{fmus["lag"].as_posix()}"
+        [instances.lag.parameters]
+        a = {A}
+        x0 = {X0}
+        {extra_lag}
+
+        [instances.gain]
+        fmu = "{fmus["gain"].as_posix()}"
+        [instances.gain.parameters]
+        k = {K_GAIN}
+
+        [[connections]]
+        from = "lag.x"
+        to = "gain.u"
+        [[connections]]
+        from = "gain.y"
+        to = "lag.u"
+    ''')
+    path = tmp_path / "loop.toml"
+    path.write_text(text)
+    return path
+
+
+def test_cli_run_writes_results_and_manifest(fmus, tmp_path, capsys):
+    config = write_toml(tmp_path, fmus)
+    out = tmp_path / "out"
+    status = cli_main(["run", str(config), "--set", "gain.k=-1.5", "--stop-time", "0.2",
+                       "--algorithm", "jacobi", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    assert captured.err == ""  # quiet when stderr is not a terminal
+    data = read_csv(out / "result.csv")
+    assert data.dtype.names == ("time", "lag.x", "gain.y", "gain.steps")
+    assert len(data) == 21 and data["time"][-1] == pytest.approx(0.2)
+    assert data["gain.y"][0] == pytest.approx(-1.5 * X0)
+    run = json.loads((out / "run.json").read_text())
+    assert run["completed"] is True and run["partial"] is False and run["steps"] == 20
+    assert run["configuration"]["experiment"]["algorithm"] == "jacobi"
+    assert run["configuration"]["instances"]["gain"]["parameters"]["k"] == -1.5
+    import hashlib
+
+    lag_entry = next(f for f in run["fmus"] if f["instance"] == "lag")
+    assert lag_entry["sha256"] == hashlib.sha256(fmus["lag"].read_bytes()).hexdigest()
+    assert lag_entry["guid"] and run["tools"]["fmpy"] and run["platform"]["system"]
+    assert run["wall_time_s"] > 0
+    assert not list(out.glob(".*.tmp"))  # atomic writes left no temporary files
+
+
+@pytest.mark.parametrize("mode, status_name", [(0, "fatal"), (1, "discard")])
+def test_fmu_failure_mid_run(fmus, tmp_path, capsys, mode, status_name):
+    config = write_toml(tmp_path, fmus, extra_lag=f"fail_at = 0.2\nfail_mode = {mode}")
+    out = tmp_path / "out"
+    status = cli_main(["run", str(config), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 1
+    assert "instance 'lag'" in err and "t = 0.2 s" in err
+    assert f"fmi2DoStep returned {status_name}" in err
+    assert "lag gave up at t = 0.2 s on purpose" in err  # the FMU's own logged message
+    run = json.loads((out / "run.json").read_text())
+    assert run["completed"] is False and run["partial"] is True
+    assert run["error"]["instance"] == "lag" and run["error"]["time"] == pytest.approx(0.2)
+    data = read_csv(out / "result.csv")
+    # samples up to the last good step: t = 0 .. 0.2 (the step from 0.2 failed)
+    np.testing.assert_allclose(data["time"], np.arange(21) * H, atol=1e-15)
+
+
+def test_failure_in_the_api_frees_every_instance(fmus):
+    system = loop_system(fmus, lag_parameters={"fail_at": 0.05})
+    result = cosim.simulate(system)
+    assert not result.completed and isinstance(result.error, FMICallError)
+    assert result.error.status == "fatal" and result.steps == 5
+    # the same FMUs run again in this process: the failed instance was freed cleanly
+    again = cosim.simulate(loop_system(fmus))
+    assert again.completed
+
+
+class InterruptAt(Observer):
+    def __init__(self, time_s):
+        self.time_s = time_s
+        self.finished_called = False
+
+    def sampled(self, step, time, values):
+        if time >= self.time_s:
+            raise KeyboardInterrupt
+
+    def finished(self, *, steps, completed, error):
+        self.finished_called = True
+
+
+def test_keyboard_interrupt_gives_partial_results(fmus, tmp_path):
+    observer = InterruptAt(0.1)
+    result = cosim.run_to_directory(loop_system(fmus), tmp_path / "out", observers=[observer])
+    assert result.interrupted and not result.completed and observer.finished_called
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["partial"] is True and run["interrupted"] is True
+    assert "interrupted" in run["error"]["message"]
+    assert len(read_csv(tmp_path / "out" / "result.csv")) == 11  # t = 0 .. 0.1
+
+
+def test_ctrl_c_on_the_command_line(fmus, tmp_path):
+    config = write_toml(tmp_path, fmus, stop_time=200.0, step_size=1e-4)  # far too long to finish
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(config), "--out", str(out)],
+                               stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    time.sleep(3.0)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 1, err
+    run = json.loads((out / "run.json").read_text())
+    assert run["partial"] is True and run["completed"] is False and run["steps"] > 0
+    assert len(read_csv(out / "result.csv")) >= 1
+
+
+def test_export_ssp_round_trip(fmus, tmp_path, capsys):
+    from fmpy.ssp.ssd import read_ssd
+
+    config = write_toml(tmp_path, fmus)
+    package = tmp_path / "loop.ssp"
+    assert cli_main(["export-ssp", str(config), str(package), "--set", "lag.a=5"]) == 0
+    ssd = read_ssd(str(package), validate=True)  # fmpy's reader checks the SSP 1.0 schema
+    components = {c.name: c for c in ssd.system.elements}
+    assert set(components) == {"lag", "gain"}
+    assert components["lag"].source == "resources/Lag.fmu"
+    kinds = {c.name: c.kind for c in components["lag"].connectors}
+    assert kinds["u"] == "input" and kinds["x"] == "output" and kinds["a"] == "parameter"
+    values = {p.name: (p.type, float(p.value)) for p in
+              components["lag"].parameterBindings[0].parameterValues[0].parameters}
+    assert values == {"a": ("Real", 5.0), "x0": ("Real", X0)}
+    gain_values = components["gain"].parameterBindings[0].parameterValues[0].parameters
+    assert [(p.name, float(p.value)) for p in gain_values] == [("k", K_GAIN)]
+    connections = {(c.startElement, c.startConnector, c.endElement, c.endConnector)
+                   for c in ssd.system.connections}
+    assert connections == {("lag", "x", "gain", "u"), ("gain", "y", "lag", "u")}
+    import zipfile
+
+    with zipfile.ZipFile(package) as archive:
+        assert archive.read("resources/Gain.fmu") == fmus["gain"].read_bytes()
