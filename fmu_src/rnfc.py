@@ -529,6 +529,7 @@ class RNFCController:
 
         # Per-step scratch buffers.
         self._xi = np.empty(N)
+        self._last_xi = np.empty(N)
         self._estimates = np.empty(rows)
         self._rate_coefficients = np.empty(rows)
         self._parameters_transposed = self._parameters.T
@@ -764,6 +765,7 @@ class RNFCController:
         for i, e_i in enumerate(out.error[0::2].tolist()):  # m terms, not rules
             ise[i] += h * e_i * e_i
         self._last_x = x.copy()
+        self._last_xi[:] = self._xi
         self.n_steps += 1
         return out
 
@@ -832,9 +834,15 @@ class RNFCController:
     # ---------------------------------------------------------- diagnostics
     def g_hat_margin(self, x) -> float:
         """Diagonal-dominance margin min_i (g_ii - sum_{j != i} |g_ij|) of G_hat(x); > 0 means invertible."""
-        g_hat = (self._w_flat @ self.basis.evaluate(np.asarray(x, dtype=float))).reshape(self.m, self.m)
-        off = np.abs(g_hat).sum(axis=1) - np.abs(np.diag(g_hat))
-        return float((np.diag(g_hat) - off).min())
+        return self._margin(self._w_flat @ self.basis.evaluate(np.asarray(x, dtype=float)))
+
+    def _margin(self, g_flat: np.ndarray) -> float:
+        if self.m == 2:
+            a, b, c, d = g_flat.tolist()
+            return min(a - abs(b), d - abs(c))
+        g_hat = g_flat.reshape(self.m, self.m)
+        diagonal = np.diag(g_hat)
+        return float((2.0 * diagonal - np.abs(g_hat).sum(axis=1)).min())
 
     def diagnostics(self, *, x=None) -> dict[str, float]:
         """Parameter norms and the G_hat margin.
@@ -850,13 +858,19 @@ class RNFCController:
         dict
             ``phi_norm``, ``theta_norm``, ``w_norm`` (Frobenius) and ``g_hat_margin``.
         """
-        if x is None:
-            x = self._last_x if self._last_x is not None else np.zeros(self.n)
+        if x is not None:
+            xi = self.basis.evaluate(np.asarray(x, dtype=float))
+        elif self._last_x is not None:
+            xi = self._last_xi  # the basis at the last stepped x, kept by step()
+        else:
+            xi = self.basis.evaluate(np.zeros(self.n))
+        m = self.m
+        row_sq = np.einsum("ij,ij->i", self._parameters, self._parameters).tolist()
         return {
-            "phi_norm": float(np.linalg.norm(self.phi)),
-            "theta_norm": float(np.linalg.norm(self.theta)),
-            "w_norm": float(np.linalg.norm(self._w_flat)),
-            "g_hat_margin": self.g_hat_margin(x),
+            "phi_norm": math.sqrt(sum(row_sq[m:2 * m])),
+            "theta_norm": math.sqrt(sum(row_sq[:m])),
+            "w_norm": math.sqrt(sum(row_sq[2 * m:])),
+            "g_hat_margin": self._margin(self._w_flat @ xi),
         }
 
     # ---------------------------------------------------------------- state
@@ -890,3 +904,5 @@ class RNFCController:
         self.ise[...] = ise
         self.n_steps = int(state["n_steps"])
         self._last_x = None if last_x is None else np.asarray(last_x, dtype=float)
+        if self._last_x is not None:
+            self.basis.evaluate(self._last_x, out=self._last_xi)

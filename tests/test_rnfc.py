@@ -307,3 +307,20 @@ def test_parameter_rates_match_the_euler_step_inside_the_sets():
     before = controller.pack_parameters()
     controller.step(1.0, 1e-6, x)
     np.testing.assert_allclose((controller.pack_parameters() - before) / 1e-6, rates, rtol=1e-6, atol=1e-9)
+
+
+def test_diagnostics_report_the_norms_and_the_margin_at_the_last_stepped_x():
+    controller, rng = _random_controller(12)
+    assert controller.diagnostics()["g_hat_margin"] == pytest.approx(controller.g_hat_margin(np.zeros(4)))
+    x = rng.normal(scale=0.3, size=4)
+    controller.step(0.0, 1e-3, x)
+    controller.control(0.0, rng.normal(size=4))  # a preview must not move the diagnostics' x
+    diagnostics = controller.diagnostics()
+    assert diagnostics["phi_norm"] == pytest.approx(np.linalg.norm(controller.phi), rel=1e-12)
+    assert diagnostics["theta_norm"] == pytest.approx(np.linalg.norm(controller.theta), rel=1e-12)
+    assert diagnostics["w_norm"] == pytest.approx(np.linalg.norm(controller.w), rel=1e-12)
+    g_hat = np.einsum("ijk,k->ij", controller.w, controller.basis.product_form(x))
+    expected = min(g_hat[0, 0] - abs(g_hat[0, 1]), g_hat[1, 1] - abs(g_hat[1, 0]))
+    assert diagnostics["g_hat_margin"] == pytest.approx(expected, rel=1e-12)
+    other = rng.normal(size=4)
+    assert controller.diagnostics(x=other)["g_hat_margin"] == pytest.approx(controller.g_hat_margin(other))
