@@ -562,6 +562,12 @@ class RNFCController:
 
     @w.setter
     def w(self, value):
+        value = np.asarray(value, dtype=float)
+        if value.shape == self.w.shape:
+            flat = value.reshape(self.m * self.m, self.n_rules)
+            if (flat < self._w_lower).any() or (flat > self._w_upper).any():
+                raise ValueError("w: w_ii must lie in [g_min, g_max] and |w_ij| <= w_offdiag_max (i != j), "
+                                 "which keeps G_hat invertible")
         self._assign("w", self.w, value)
 
     @staticmethod

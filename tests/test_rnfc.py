@@ -324,3 +324,15 @@ def test_diagnostics_report_the_norms_and_the_margin_at_the_last_stepped_x():
     assert diagnostics["g_hat_margin"] == pytest.approx(expected, rel=1e-12)
     other = rng.normal(size=4)
     assert controller.diagnostics(x=other)["g_hat_margin"] == pytest.approx(controller.g_hat_margin(other))
+
+
+def test_assigning_w_outside_the_projection_box_is_refused():
+    controller = RNFCController()
+    w = controller.w.copy()
+    w[0, 1, 7] = 0.06
+    with pytest.raises(ValueError, match="w: w_ii must lie in"):
+        controller.w = w
+    w[0, 1, 7] = 0.0
+    w[1, 1, 3] = 0.05
+    with pytest.raises(ValueError, match="w: w_ii must lie in"):
+        controller.w = w
