@@ -226,10 +226,8 @@ class RNFCController(ProjectSlave):
         return self._time
 
     # ------------------------------------------------------------------ stepping
-    def do_step(self, current_time: float, step_size: float) -> bool:
-        self._time = float(current_time)
-        if not self._initialized:
-            self._raise_logged("fmi2DoStep called before exitInitializationMode")
+    def _do_step(self, current_time: float, step_size: float) -> bool:
+        self._time = current_time
         used = STATE_INPUTS + (REFERENCE_INPUTS if self._v_external_reference else ())
         problem = self._check_finite_inputs(
             ((spec.name, getattr(self, "_v_" + spec.name)) for spec in used), current_time
@@ -249,46 +247,35 @@ class RNFCController(ProjectSlave):
                 Fmi2Status.discard,
             )
             return False
-        except Exception as exc:
-            self._log_exception("fmi2DoStep", exc, Fmi2Status.error)
-            raise
         self._outputs = self._output_list(out, controller.ise, controller.diagnostics())
         return True
 
     # ------------------------------------------------------------------ FMU state
-    def _get_fmu_state(self) -> dict:
-        result: list[dict] = []
+    def _get_state(self) -> dict:
+        state = {}
+        state.update(
+            parameters=self._parameter_values(),
+            inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
+            initialized=self._initialized,
+            start_time=self._start_time,
+            time=self._time,
+            outputs=None if self._outputs is None else list(self._outputs),
+            controller=None if not self._initialized else self._controller.get_state(),
+        )
+        return state
 
-        def action():
-            state = self._state_header()
-            state.update(
-                parameters=self._parameter_values(),
-                inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
-                initialized=self._initialized,
-                start_time=self._start_time,
-                time=self._time,
-                outputs=None if self._outputs is None else list(self._outputs),
-                controller=None if not self._initialized else self._controller.get_state(),
-            )
-            result.append(state)
-        self._guarded("fmi2GetFMUstate", action)
-        return result[0]
-
-    def _set_fmu_state(self, state: dict) -> None:
-        def action():
-            self._check_state_header(state)
-            for name, value in state["parameters"].items():
-                setattr(self, "_v_" + name, value)
-            for name, value in state["inputs"].items():
-                setattr(self, "_v_" + name, value)
-            self._start_time = state["start_time"]
-            self._time = state["time"]
-            self._initialized = state["initialized"]
-            self._outputs = None if state["outputs"] is None else list(state["outputs"])
-            self._preview_key = None
-            if state["controller"] is not None:
-                self._make_controller().set_state(state["controller"])
-            else:
-                # a state from before initialisation: a pristine controller
-                self._controller = None
-        self._guarded("fmi2SetFMUstate", action)
+    def _set_state(self, state: dict) -> None:
+        for name, value in state["parameters"].items():
+            setattr(self, "_v_" + name, value)
+        for name, value in state["inputs"].items():
+            setattr(self, "_v_" + name, value)
+        self._start_time = state["start_time"]
+        self._time = state["time"]
+        self._initialized = state["initialized"]
+        self._outputs = None if state["outputs"] is None else list(state["outputs"])
+        self._preview_key = None
+        if state["controller"] is not None:
+            self._make_controller().set_state(state["controller"])
+        else:
+            # a state from before initialisation: a pristine controller
+            self._controller = None

@@ -22,6 +22,8 @@ failures that are not a discarded step return ``fmi2Fatal``. Messages queued wit
 """
 from __future__ import annotations
 
+import ctypes
+import functools
 import json
 import math
 import uuid
@@ -71,6 +73,37 @@ _VARIABILITY = {name: Fmi2Variability[name] for name in ("fixed", "tunable", "co
 
 class FMUCallFailed(RuntimeError):
     """Raised out of a callback after its message was logged; pythonfmu reports fmi2Fatal."""
+
+
+_py_incref = ctypes.pythonapi.Py_IncRef
+_py_incref.argtypes = [ctypes.py_object]
+_py_incref.restype = None
+
+
+def _fmi_boundary(function: str):
+    """Wrap a method the pythonfmu C wrapper calls: log any exception, then fail safely.
+
+    pythonfmu 0.7.0's ``handle_py_exception`` releases its references to the slave class,
+    the instance and the log queue (``cleanPyObject``) without clearing them, and the
+    instance destructor releases them again: every exception that reaches the wrapper
+    frees live objects one reference early, and after a few the host crashes (measured:
+    a segmentation fault after 3-5 failed exitInitializationMode calls). Taking one extra
+    reference to each right before the exception leaves balances that exactly; it is
+    tied to pythonfmu 0.7.0, which the build pins and `_check_bundle` verifies.
+    """
+    def decorate(method):
+        @functools.wraps(method)
+        def wrapper(self, *args):
+            try:
+                return method(self, *args)
+            except Exception as exc:
+                if not isinstance(exc, FMUCallFailed):
+                    self._log_exception(function, exc, Fmi2Status.error)
+                for referenced in (type(self), self, self.log_queue):
+                    _py_incref(referenced)
+                raise FMUCallFailed(f"{function} failed: {exc}") from None
+        return wrapper
+    return decorate
 
 
 @dataclass(frozen=True)
@@ -158,6 +191,7 @@ class ProjectSlave(Fmi2Slave):
             # run from the source tree: stable, but marks the code as unbuilt
             self.guid = str(uuid.uuid5(uuid.NAMESPACE_URL, f"rnfc-cosim:{type(self).__name__}:source-tree"))
         self._check_bundle()
+        self._forget_duplicate_path_entries()
         self._initialized = False
         self._start_time = 0.0
         self._fixed_names: set[str] = set()
@@ -173,18 +207,18 @@ class ProjectSlave(Fmi2Slave):
         if info is None or self.resources is None:
             return
         resources = Path(self.resources).resolve()
-        bundle = Path(__file__).resolve().parent
-        if bundle.parent != resources:
-            # The same package name can be loaded from another folder (the FMU extracted
-            # twice, or the build's staging copy). Identical source hash -> identical code.
-            theirs = _bundle_hash(bundle.parent)
-            if theirs != info["source_hash"]:
-                raise ImportError(
-                    f"{type(self).__name__}: the package {info['package']!r} already imported "
-                    f"in this process comes from {bundle}, not from this FMU's resources "
-                    f"{resources}, and its source hash {theirs!r} differs from this FMU's "
-                    f"{info['source_hash']!r}; refusing to run another FMU's code"
-                )
+        mine = _bundle_hash(resources)
+        running_from = Path(__file__).resolve().parent.parent
+        running = info["source_hash"] if running_from == resources else _bundle_hash(running_from)
+        # The same names can be loaded from another folder (the FMU extracted twice, or
+        # the build's staging copy): that is harmless only if the source hash is the same.
+        if mine is None or running != mine:
+            raise ImportError(
+                f"{type(self).__name__}: the package {info['package']!r} already imported in "
+                f"this process comes from {running_from} (source sha256 {running}), not from "
+                f"this FMU's resources {resources} (source sha256 {mine}); refusing to run "
+                "another FMU's code: load the two in separate processes"
+            )
         if PYTHONFMU_VERSION != info["pythonfmu_version"]:
             raise ImportError(
                 f"{type(self).__name__}: built with pythonfmu {info['pythonfmu_version']}, but "
@@ -192,6 +226,22 @@ class ProjectSlave(Fmi2Slave):
                 f"{Path(pythonfmu.__file__).parent} (all FMUs in a process share the name "
                 "'pythonfmu'); load FMUs built with different pythonfmu versions in separate processes"
             )
+
+    def _forget_duplicate_path_entries(self) -> None:
+        """pythonfmu 0.7.0 prepends the resources folder to sys.path on every instantiate;
+        keep one entry so that 200 instantiate/free cycles do not grow sys.path by 200."""
+        if self.resources is None:
+            return
+        import sys
+        first = True
+        kept = []
+        for entry in sys.path:
+            if entry == self.resources:
+                if not first:
+                    continue
+                first = False
+            kept.append(entry)
+        sys.path[:] = kept
 
     # ------------------------------------------------------------------ variables
     def _declare(self, spec: VariableSpec, *, getter: Callable, setter: Callable | None) -> None:
@@ -260,16 +310,6 @@ class ProjectSlave(Fmi2Slave):
     def _time_for_log(self) -> float:
         return self._start_time
 
-    def _guarded(self, function: str, action: Callable[[], None]) -> None:
-        """Run a callback; log any exception with its message, then fail (fmi2Fatal)."""
-        try:
-            action()
-        except FMUCallFailed:
-            raise
-        except Exception as exc:
-            self._log_exception(function, exc, Fmi2Status.error)
-            raise FMUCallFailed(f"{function} failed: {exc}") from exc
-
     def _check_finite_inputs(self, names_values, time: float) -> str | None:
         """Message naming the first non-finite input, or None."""
         for name, value in names_values:
@@ -278,43 +318,100 @@ class ProjectSlave(Fmi2Slave):
         return None
 
     # ------------------------------------------------------------------ FMI callbacks
+    @_fmi_boundary("fmi2SetupExperiment")
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        def action():
-            start = float(start_time)
-            if not math.isfinite(start):
-                raise ValueError(f"startTime must be finite, got {start!r}")
-            self._start_time = start
-            self._on_parameter_change()
-        self._guarded("fmi2SetupExperiment", action)
+        start = float(start_time)
+        if not math.isfinite(start):
+            raise ValueError(f"startTime must be finite, got {start!r}")
+        self._start_time = start
+        self._on_parameter_change()
 
+    @_fmi_boundary("fmi2EnterInitializationMode")
     def enter_initialization_mode(self):
         pass
 
+    @_fmi_boundary("fmi2ExitInitializationMode")
     def exit_initialization_mode(self):
-        def action():
-            self._initialize()
-            self._initialized = True
         try:
-            action()
+            self._initialize()
         except ValueError as exc:
             # fmu_src names the parameter and the rule; pythonfmu reports fmi2Fatal
             message = f"invalid parameters: {self._translate_message(str(exc))}"
             self._raise_logged(f"fmi2ExitInitializationMode failed: {message}", Fmi2Status.error)
-        except FMUCallFailed:
-            raise
-        except Exception as exc:
-            self._log_exception("fmi2ExitInitializationMode", exc, Fmi2Status.error)
-            raise FMUCallFailed(f"fmi2ExitInitializationMode failed: {exc}") from exc
+        self._initialized = True
 
-    def _translate_message(self, message: str) -> str:
-        """Hook: rename fmu_src field names to FMI names in a message."""
-        return message
+    @_fmi_boundary("fmi2DoStep")
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        """False (fmi2Discard) for a refused step; the subclass's `_do_step` decides."""
+        if not self._initialized:
+            self._raise_logged("fmi2DoStep called before exitInitializationMode")
+        return self._do_step(float(current_time), float(step_size))
 
-    def _initialize(self) -> None:
-        raise NotImplementedError
-
+    @_fmi_boundary("fmi2Terminate")
     def terminate(self):
         pass
+
+    @_fmi_boundary("fmi2GetReal")
+    def get_real(self, vrs):
+        return super().get_real(vrs)
+
+    @_fmi_boundary("fmi2GetInteger")
+    def get_integer(self, vrs):
+        return super().get_integer(vrs)
+
+    @_fmi_boundary("fmi2GetBoolean")
+    def get_boolean(self, vrs):
+        return super().get_boolean(vrs)
+
+    @_fmi_boundary("fmi2GetString")
+    def get_string(self, vrs):
+        return super().get_string(vrs)
+
+    @_fmi_boundary("fmi2SetReal")
+    def set_real(self, vrs, values):
+        return super().set_real(vrs, values)
+
+    @_fmi_boundary("fmi2SetInteger")
+    def set_integer(self, vrs, values):
+        return super().set_integer(vrs, values)
+
+    @_fmi_boundary("fmi2SetBoolean")
+    def set_boolean(self, vrs, values):
+        return super().set_boolean(vrs, values)
+
+    @_fmi_boundary("fmi2SetString")
+    def set_string(self, vrs, values):
+        return super().set_string(vrs, values)
+
+    @_fmi_boundary("fmi2GetFMUstate")
+    def _get_fmu_state(self) -> dict:
+        state = self._state_header()
+        state.update(self._get_state())
+        return state
+
+    @_fmi_boundary("fmi2SetFMUstate")
+    def _set_fmu_state(self, state: dict) -> None:
+        if isinstance(state, dict) and "unreadable" in state:
+            raise ValueError(f"the serialized FMU state is not readable: {state['unreadable']}")
+        self._check_state_header(state)
+        self._set_state(state)
+
+    @staticmethod
+    def _fmu_state_from_bytes(state: bytes) -> dict:
+        # called on the class (no instance to log to): never raise here, report in setFMUstate
+        try:
+            return json.loads(state.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            return {"unreadable": str(exc)}
+
+    def _do_step(self, current_time: float, step_size: float) -> bool:
+        raise NotImplementedError
+
+    def _get_state(self) -> dict:
+        raise NotImplementedError
+
+    def _set_state(self, state: dict) -> None:
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ state
     def _state_header(self) -> dict:

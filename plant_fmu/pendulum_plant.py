@@ -191,10 +191,8 @@ class PendulumPlant(ProjectSlave):
         return self._time
 
     # ------------------------------------------------------------------ stepping
-    def do_step(self, current_time: float, step_size: float) -> bool:
-        self._time = float(current_time)
-        if not self._initialized:
-            self._raise_logged("fmi2DoStep called before exitInitializationMode")
+    def _do_step(self, current_time: float, step_size: float) -> bool:
+        self._time = current_time
         u1, u2 = self._v_u1, self._v_u2
         problem = self._check_finite_inputs((("u1", u1), ("u2", u2)), current_time)
         if problem is not None:
@@ -213,9 +211,6 @@ class PendulumPlant(ProjectSlave):
                 Fmi2Status.discard,
             )
             return False
-        except Exception as exc:
-            self._log_exception("fmi2DoStep", exc, Fmi2Status.error)
-            raise
         limit = self._v_divergence_limit
         if abs(x[0]) > limit or abs(x[2]) > limit:
             stepper.set_state(before)
@@ -234,38 +229,31 @@ class PendulumPlant(ProjectSlave):
     def _parameter_values(self) -> dict:
         return {spec.name: getattr(self, "_v_" + spec.name) for spec in PARAMETERS}
 
-    def _get_fmu_state(self) -> dict:
-        def action():
-            state = self._state_header()
-            state.update(
-                parameters=self._parameter_values(),
-                inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
-                initialized=self._initialized,
-                start_time=self._start_time,
-                time=self._time,
-                stepper=None if self._stepper is None else self._stepper.get_state(),
-            )
-            result.append(state)
-        result: list[dict] = []
-        self._guarded("fmi2GetFMUstate", action)
-        return result[0]
+    def _get_state(self) -> dict:
+        state = {}
+        state.update(
+            parameters=self._parameter_values(),
+            inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
+            initialized=self._initialized,
+            start_time=self._start_time,
+            time=self._time,
+            stepper=None if self._stepper is None else self._stepper.get_state(),
+        )
+        return state
 
-    def _set_fmu_state(self, state: dict) -> None:
-        def action():
-            self._check_state_header(state)
-            rebuild = state["parameters"] != self._parameter_values() or self._stepper is None
-            for name, value in state["parameters"].items():
-                setattr(self, "_v_" + name, value)
-            for name, value in state["inputs"].items():
-                setattr(self, "_v_" + name, value)
-            self._start_time = state["start_time"]
-            self._time = state["time"]
-            self._initialized = state["initialized"]
-            if state["stepper"] is None:
-                self._model = self._stepper = self._outputs = None
-                return
-            if rebuild:
-                self._initialize()
-            self._stepper.set_state(state["stepper"])
-            self._publish()
-        self._guarded("fmi2SetFMUstate", action)
+    def _set_state(self, state: dict) -> None:
+        rebuild = state["parameters"] != self._parameter_values() or self._stepper is None
+        for name, value in state["parameters"].items():
+            setattr(self, "_v_" + name, value)
+        for name, value in state["inputs"].items():
+            setattr(self, "_v_" + name, value)
+        self._start_time = state["start_time"]
+        self._time = state["time"]
+        self._initialized = state["initialized"]
+        if state["stepper"] is None:
+            self._model = self._stepper = self._outputs = None
+            return
+        if rebuild:
+            self._initialize()
+        self._stepper.set_state(state["stepper"])
+        self._publish()
