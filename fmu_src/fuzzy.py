@@ -152,10 +152,10 @@ class FuzzyBasis:
 
     Notes
     -----
-    :meth:`evaluate` computes all memberships in one vectorised pass over the
-    concatenated centres, forms the Kronecker product with outer products into
-    preallocated buffers, and normalises by the total (the product of the
-    per-input sums).  If that total underflows (narrow sets, far-away x), it
+    :meth:`evaluate` computes all memberships in one vectorised pass over a
+    padded (n, max count) array, divides the first input's memberships by the
+    denominator of (10) (the product of the per-input sums), and forms the
+    Kronecker product with outer products into preallocated buffers.  If that total underflows (narrow sets, far-away x), it
     recomputes with each input's memberships rescaled by their largest
     exponent, which (10) is invariant to.
     """
@@ -170,10 +170,10 @@ class FuzzyBasis:
         self._inv_widths = 1.0 / np.concatenate([np.asarray(row) for row in grid.widths])
         self._starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.intp)
         # Padded (n, max count) layout so that one broadcast call covers every
-        # input; the padding is computed but never used (its exponent is 0).
+        # input; a padding entry has its centre at infinity, so its membership is 0.
         widest = max(self.counts)
-        self._padded_centres = np.zeros((self.n_inputs, widest))
-        self._exponent_scale = np.zeros((self.n_inputs, widest))  # -0.5 / sigma^2
+        self._padded_centres = np.full((self.n_inputs, widest), np.inf)
+        self._exponent_scale = np.full((self.n_inputs, widest), -0.5)  # -0.5 / sigma^2
         for i, (c_row, s_row) in enumerate(zip(grid.centres, grid.widths)):
             self._padded_centres[i, :len(c_row)] = c_row
             self._exponent_scale[i, :len(c_row)] = -0.5 / np.square(s_row)
@@ -234,17 +234,19 @@ class FuzzyBasis:
         np.multiply(deviation, self._exponent_scale, out=self._mu)
         np.multiply(self._mu, deviation, out=self._mu)
         np.exp(self._mu, out=self._mu)
-        if self.n_inputs == 1:
-            out[:] = self._first_factor
-        else:
-            last_column, last_row, _ = self._stage_plan[-1]
-            for column, row, target_2d in self._stage_plan[:-1]:
-                np.multiply(column, row, out=target_2d)
-            np.multiply(last_column, last_row, out=out.reshape(last_column.size, last_row.size))
-        total = out.sum()
+        # The denominator of (10) is the product of the per-input sums; dividing
+        # the first factor by it normalises the whole Kronecker product.
+        total = math.prod(np.add.reduce(self._mu, axis=1).tolist())
         if not total > _UNDERFLOW_GUARD:
             return self._evaluate_rescaled(x, out)
-        np.multiply(out, 1.0 / total, out=out)
+        np.multiply(self._first_factor, 1.0 / total, out=self._first_factor)
+        if self.n_inputs == 1:
+            out[:] = self._first_factor
+            return out
+        last_column, last_row, _ = self._stage_plan[-1]
+        for column, row, target_2d in self._stage_plan[:-1]:
+            np.multiply(column, row, out=target_2d)
+        np.multiply(last_column, last_row, out=out.reshape(last_column.size, last_row.size))
         return out
 
     def _kronecker(self, factors, out):
