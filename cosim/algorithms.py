@@ -14,6 +14,7 @@ Each entry of ``instances`` is an :class:`~cosim.execution.InstanceRuntime` with
 * ``multiple`` -- it steps at base steps ``k`` with ``k % multiple == 0``;
 * ``step_size(k)`` -- the size of the step that starts at base step ``k``
   (``multiple * h``, or shorter for a shortened last step);
+* ``final_step_start`` -- the base step at which its last step starts;
 * ``fetch()`` -- set its connected inputs from the exchange buffer (None: no inputs);
 * ``publish()`` -- read its connected outputs into the exchange buffer (None: none);
 * ``do_step(t, step_size)``.
@@ -41,6 +42,14 @@ class Algorithm:
         """Take the instances (configuration order) and the stepping order (same objects)."""
         self._instances = tuple(instances)
         self._order = tuple(order)
+        # Fast path for single-rate systems: while every step has its regular size, a base
+        # step is a fixed sequence of bound calls (no modulo, no per-step lists).
+        self._single_rate = all(rt.multiple == 1 for rt in self._instances)
+        self._regular_until = min((rt.final_step_start for rt in self._instances), default=0)
+        self._prepare_fast_path()
+
+    def _prepare_fast_path(self) -> None:
+        pass
 
     def step(self, k: int, time: float) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -57,7 +66,20 @@ class JacobiAlgorithm(Algorithm):
 
     name = "jacobi"
 
+    def _prepare_fast_path(self) -> None:
+        self._fetches = tuple(rt.fetch for rt in self._instances if rt.fetch is not None)
+        self._steppers = tuple((rt.do_step, rt.step_size(0)) for rt in self._instances)
+        self._publishes = tuple(rt.publish for rt in self._instances if rt.publish is not None)
+
     def step(self, k: int, time: float) -> None:
+        if self._single_rate and k < self._regular_until:
+            for fetch in self._fetches:
+                fetch()
+            for do_step, step_size in self._steppers:
+                do_step(time, step_size)
+            for publish in self._publishes:
+                publish()
+            return
         stepping = [rt for rt in self._instances if k % rt.multiple == 0]
         for rt in stepping:
             if rt.fetch is not None:
@@ -79,7 +101,18 @@ class GaussSeidelAlgorithm(Algorithm):
 
     name = "gauss-seidel"
 
+    def _prepare_fast_path(self) -> None:
+        self._sequence = tuple((rt.fetch, rt.do_step, rt.step_size(0), rt.publish) for rt in self._order)
+
     def step(self, k: int, time: float) -> None:
+        if self._single_rate and k < self._regular_until:
+            for fetch, do_step, step_size, publish in self._sequence:
+                if fetch is not None:
+                    fetch()
+                do_step(time, step_size)
+                if publish is not None:
+                    publish()
+            return
         for rt in self._order:
             if k % rt.multiple == 0:
                 if rt.fetch is not None:

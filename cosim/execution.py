@@ -66,6 +66,11 @@ class InstanceRuntime:
         """Size (s) of this instance's step that starts at base step `k`."""
         return self._final_size if k == self._final_start else self._macro_step
 
+    @property
+    def final_step_start(self) -> int:
+        """The base step at which this instance's last step starts."""
+        return self._final_start
+
 
 def _chain(calls: Sequence[Callable[[], None]]) -> Callable[[], None] | None:
     if not calls:
@@ -119,7 +124,6 @@ class Execution:
         self._row = np.zeros(len(self.columns))
         self._record_reads: list[tuple[Callable[[], None], np.ndarray, np.ndarray]] = []
         self._exchange: dict[str, np.ndarray] = {}
-        self._inputs: list[np.ndarray] = []
 
     # -- time ----------------------------------------------------------------------------
     def time_at(self, k: int) -> float:
@@ -215,11 +219,17 @@ class Execution:
             calls = []
             for var_type, pairs in groups.items():
                 kind = _kind(var_type)
-                values = np.zeros(len(pairs), dtype=value_dtype(var_type))
-                self._inputs.append(values)
                 indices = np.array([index for _, (_, index) in pairs], dtype=np.intp)
-                setter = slave.make_setter(var_type, [vr for vr, _ in pairs], values)
-                calls.append(_gather_then(self._exchange[kind], indices, values, setter))
+                vrs = [vr for vr, _ in pairs]
+                first = int(indices[0])
+                if np.array_equal(indices, np.arange(first, first + len(indices))):
+                    # the sources lie side by side in the buffer: set straight from it, no copy
+                    view = self._exchange[kind][first:first + len(indices)]
+                    calls.append(slave.make_setter(var_type, vrs, view))
+                else:
+                    values = np.zeros(len(pairs), dtype=value_dtype(var_type))
+                    setter = slave.make_setter(var_type, vrs, values)
+                    calls.append(_gather_then(self._exchange[kind], indices, values, setter))
             runtimes[name].fetch = _chain(calls)
             runtimes[name].sources = tuple(
                 runtimes[c.source_instance] for c in system.connections if c.target_instance == name)

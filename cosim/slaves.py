@@ -310,9 +310,21 @@ class FMUSlave(Slave):
                 if status > 1:
                     self.logger.warning("fmi2Terminate returned %s", _status_name(status))
         finally:
+            if self._instantiated and self._frees_twice_after_fatal():
+                # pythonfmu <= 0.7 releases its Python objects when a Python exception becomes
+                # fmi2Fatal and again in fmi2FreeInstance: freeing would corrupt this process's
+                # heap (a crash at the next garbage collection).  Leave that one instance (and
+                # its library) allocated instead.
+                self.logger.warning("not calling fmi2FreeInstance after fmi2Fatal: %s frees its "
+                                    "Python objects twice in that case", self.model.generation_tool)
+                return
             if self._instantiated:
                 self._functions["fmi2FreeInstance"](self._component)
             self._fmu.freeLibrary()
+
+    def _frees_twice_after_fatal(self) -> bool:
+        tool = (self.model.generation_tool or "").lower()
+        return self._failed_status == 4 and tool.startswith("pythonfmu")
 
 
 # ----------------------------------------------------------------------------------------

@@ -803,7 +803,8 @@ def _expect(value: Any, kind: type | tuple[type, ...], *, what: str, source: str
 
 
 def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
-                     source: str | None = None) -> SystemDescription:
+                     source: str | None = None,
+                     fmu_paths: Mapping[str, str | os.PathLike] | None = None) -> SystemDescription:
     """Build a SystemDescription from parsed TOML data (see docs/readme-master.md).
 
     Parameters
@@ -814,7 +815,11 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         FMU paths are relative to this directory (the config file's directory).
     source : str, optional
         The file name, for messages.
+    fmu_paths : mapping, optional
+        ``{instance: path}`` replacing the file's ``fmu`` of those instances (for FMUs
+        built elsewhere, e.g. in a test's temporary directory).
     """
+    fmu_paths = dict(fmu_paths or {})
     _check_keys(data, _TOP_KEYS, source=source, where="")
     experiment = _expect(data.get("experiment", {}), dict, what="[experiment] must be a table",
                          source=source, key="experiment")
@@ -838,7 +843,10 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         python = None
         if "fmu" in entry and "python" in entry:
             raise ConfigError("give 'fmu' or 'python', not both", source=source, key=here)
-        if "fmu" in entry:
+        if name in fmu_paths:
+            fmu_path = Path(fmu_paths.pop(name)).resolve()
+            model = read_model_info(fmu_path, source=source, key=f"{here}.fmu")
+        elif "fmu" in entry:
             raw = _expect(entry["fmu"], str, what="'fmu' must be a path string", source=source, key=f"{here}.fmu")
             fmu_path = (base / raw).resolve()
             model = read_model_info(fmu_path, source=source, key=f"{here}.fmu")
@@ -855,6 +863,10 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         instances.append(InstanceSpec(name=name, model=model, fmu=fmu_path, slave_class=slave_class,
                                       step_multiple=entry.get("step_multiple", 1),
                                       parameters=tuple(parameters.items()), python=python))
+    if fmu_paths:
+        unknown = next(iter(fmu_paths))
+        raise ConfigError(f"fmu_paths names unknown instance '{unknown}'"
+                          + _did_you_mean(unknown, instances_table), source=source, key="instances")
     connections = []
     raw_connections = _expect(data.get("connections", []), list,
                               what="connections must be an array of {from, to} tables",
@@ -891,10 +903,12 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         tolerance=experiment.get("tolerance"), source=source)
 
 
-def load_system(path: str | os.PathLike) -> SystemDescription:
+def load_system(path: str | os.PathLike, *,
+                fmu_paths: Mapping[str, str | os.PathLike] | None = None) -> SystemDescription:
     """Read, resolve and validate a TOML system description.
 
-    FMU paths in the file are relative to the file's directory.
+    FMU paths in the file are relative to the file's directory.  `fmu_paths`
+    (``{instance: path}``) replaces them for the instances it names.
 
     Raises
     ------
@@ -911,4 +925,4 @@ def load_system(path: str | os.PathLike) -> SystemDescription:
         raise ConfigError("configuration file does not exist", source=source) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", source=source) from None
-    return system_from_dict(data, base_dir=path.parent, source=source)
+    return system_from_dict(data, base_dir=path.parent, source=source, fmu_paths=fmu_paths)

@@ -80,10 +80,12 @@ GAIN_SOURCE = textwrap.dedent('''
             self.enable = True
             self.steps = 0
             self.register_variable(Real("u", causality=Fmi2Causality.input))
-            self.register_variable(Boolean("enable", causality=Fmi2Causality.input))
+            self.register_variable(Boolean("enable", causality=Fmi2Causality.input,
+                                           variability=Fmi2Variability.discrete))
             self.register_variable(Real("y", causality=Fmi2Causality.output,
                                         getter=lambda: self.k * self.u if self.enable else 0.0))
-            self.register_variable(Integer("steps", causality=Fmi2Causality.output))
+            self.register_variable(Integer("steps", causality=Fmi2Causality.output,
+                                           variability=Fmi2Variability.discrete))
             self.register_variable(Real("k", causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.tunable))
 
