@@ -209,9 +209,11 @@ class ProjectSlave(Fmi2Slave):
         resources = Path(self.resources).resolve()
         mine = _bundle_hash(resources)
         running_from = Path(__file__).resolve().parent.parent
-        running = info["source_hash"] if running_from == resources else _bundle_hash(running_from)
-        # The same names can be loaded from another folder (the FMU extracted twice, or
-        # the build's staging copy): that is harmless only if the source hash is the same.
+        # build_info belongs to the code actually running (the class comes from the cached
+        # module). The same names can be loaded from another folder (the FMU extracted
+        # twice, by two importers, or the build's staging copy): harmless only if the
+        # source hash is the same.
+        running = info["source_hash"]
         if mine is None or running != mine:
             raise ImportError(
                 f"{type(self).__name__}: the package {info['package']!r} already imported in "
