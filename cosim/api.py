@@ -60,11 +60,11 @@ def simulate(system: SystemDescription, *, observers: Sequence[Observer] = (),
         execution.run()
     except SimulationError as exc:
         error = exc
-        _log.error("%s", exc)
+        _log.info("%s", exc)
     except KeyboardInterrupt:
         interrupted = True
         error = SimulationError("interrupted (KeyboardInterrupt)", time=execution.time)
-        _log.error("%s", error)
+        _log.info("%s", error)
     finally:
         execution.close(error)
     wall_time = _time.perf_counter() - start

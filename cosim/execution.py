@@ -21,6 +21,7 @@ reads the recorded variables and tells the observers.
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import shutil
 import tempfile
@@ -117,7 +118,6 @@ class Execution:
         self.failed = False
         self.slaves: dict[str, Slave] = {}
         self._runtimes: list[InstanceRuntime] = []
-        self._tmpdir: str | None = None
         self._opened = False
         self._closed = False
         self._notified_start = False
@@ -150,18 +150,10 @@ class Execution:
         if self._opened:
             return
         self._opened = True
-        unzip_dirs: dict[Path, str] = {}
         try:
             for spec in self.system.instances:
                 if spec.fmu is not None:
-                    if spec.fmu not in unzip_dirs:
-                        from fmpy import extract
-
-                        if self._tmpdir is None:
-                            self._tmpdir = tempfile.mkdtemp(prefix="cosim-")
-                        target = Path(self._tmpdir, f"{len(unzip_dirs)}-{spec.fmu.stem}")
-                        unzip_dirs[spec.fmu] = str(extract(str(spec.fmu), unzipdir=str(target)))
-                    slave: Slave = FMUSlave(spec.name, spec.model, unzip_dirs[spec.fmu])
+                    slave: Slave = FMUSlave(spec.name, spec.model, extracted_fmu(spec.fmu, spec.model.sha256))
                 else:
                     slave = InProcessSlave(spec.name, spec.model, spec.slave_class)
                 self.slaves[spec.name] = slave
@@ -375,8 +367,33 @@ class Execution:
                     slave.close()
                 except Exception as exc:  # freeing must go on for the other instances
                     _log.warning("instance '%s': freeing failed: %s", name, exc)
-            if self._tmpdir is not None:
-                shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+
+_EXTRACTED: dict[tuple[str, str | None], str] = {}
+_EXTRACT_ROOT: list[str] = []
+
+
+def extracted_fmu(path: Path, sha256: str | None) -> str:
+    """The directory into which the FMU at `path` is extracted, once per process.
+
+    Every instance of the same FMU file (same path and hash), in this and in later runs,
+    shares one extraction: the FMU's library and, for pythonfmu FMUs, its Python
+    modules are loaded once per process, and importers that check where their code
+    was imported from see the same resources folder every time.  The folder is
+    deleted when the process exits.
+    """
+    key = (str(path), sha256)
+    directory = _EXTRACTED.get(key)
+    if directory is None:
+        from fmpy import extract
+
+        if not _EXTRACT_ROOT:
+            _EXTRACT_ROOT.append(tempfile.mkdtemp(prefix="cosim-fmus-"))
+            atexit.register(shutil.rmtree, _EXTRACT_ROOT[0], True)
+        target = Path(_EXTRACT_ROOT[0], f"{len(_EXTRACTED)}-{path.stem}")
+        directory = str(extract(str(path), unzipdir=str(target)))
+        _EXTRACTED[key] = directory
+    return directory
 
 
 def _gather_then(buffer: np.ndarray, indices: np.ndarray, values: np.ndarray,

@@ -130,3 +130,16 @@ def lag_step(x: float, u: float, a: float, h: float) -> float:
     """The Lag's exact zero-order-hold update, for expected values in tests."""
     decay = math.exp(-a * h)
     return decay * x + (1.0 - decay) * u / a
+
+
+def paper_system(built_fmus: dict):
+    """experiments/paper.toml with the FMUs of the session fixture ``built_fmus``.
+
+    Hook for the agreement test against fmu_src/closed_loop.py: e.g.
+    ``cosim.simulate(paper_system(built_fmus).replace(stop_time=0.5, algorithm="jacobi"))``.
+    """
+    import cosim
+
+    config = Path(__file__).resolve().parents[1] / "experiments" / "paper.toml"
+    return cosim.load_system(config, fmu_paths={"plant": built_fmus["PendulumPlant"],
+                                                "controller": built_fmus["RNFCController"]})
