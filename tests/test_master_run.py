@@ -20,7 +20,7 @@ import pytest
 
 import cosim
 from cosim.cli import main as cli_main
-from cosim.errors import FMICallError
+from cosim.errors import ConfigError, FMICallError
 from cosim.observers import Observer
 from cosim.results import read_csv
 from cosim.system import system_from_dict
@@ -156,8 +156,7 @@ def test_output_interval_and_shortened_last_step(fmus):
 
 
 def test_fixed_step_fmu_refuses_a_shortened_step(fmus, tmp_path, capsys):
-    with pytest.raises(cosim.ConfigError if hasattr(cosim, "ConfigError") else ValueError,
-                       match="canHandleVariableCommunicationStepSize=false"):
+    with pytest.raises(ConfigError, match="canHandleVariableCommunicationStepSize=false"):
         loop_system(fmus, lag_fmu="fixed_lag", stop_time=0.105)
     assert loop_system(fmus, lag_fmu="fixed_lag", stop_time=0.1).base_step_count == 10
 
