@@ -116,7 +116,11 @@ class RNFCParameters:
                     raise ValueError(f"{f.name}: must be a bool, got {value!r}")
                 object.__setattr__(self, f.name, bool(value))
             elif f.name in _INT_FIELDS:
-                if isinstance(value, (bool, np.bool_)) or not float(value).is_integer():
+                try:
+                    integral = not isinstance(value, (bool, np.bool_)) and float(value).is_integer()
+                except (TypeError, ValueError, OverflowError):
+                    integral = False
+                if not integral:
                     raise ValueError(f"{f.name}: must be an integer, got {value!r}")
                 object.__setattr__(self, f.name, int(value))
             else:
@@ -530,7 +534,6 @@ class RNFCController:
         # Per-step scratch buffers.
         self._xi = np.empty(N)
         self._last_xi = np.empty(N)
-        self._estimates = np.empty(rows)
         self._rate_coefficients = np.empty(rows)
         self._parameters_transposed = self._parameters.T
         probe = dger(0.0, np.zeros(N), np.zeros(rows), a=self._parameters_transposed,

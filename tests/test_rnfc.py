@@ -76,6 +76,8 @@ def test_reference_model_matrices_and_hurwitz_check():
     (dict(r_weight=-1.0), "r_weight: must be > 0"),
     (dict(mf_count=1), "mf_count: must be >= 2"),
     (dict(mf_count=2.5), "mf_count: must be an integer"),
+    (dict(mf_count="five"), "mf_count: must be an integer"),
+    (dict(adaptation=2), "adaptation: must be a bool"),
     (dict(mf_width=0.0), "mf_width: must be > 0"),
     (dict(g0=0.05), r"g0: must lie in \[g_min, g_max\]"),
     (dict(g_min=0.0), "g_min: must be > 0"),
