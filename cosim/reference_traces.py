@@ -75,6 +75,7 @@ __all__ = [
     "PAPER_PLANT_PARAMETERS",
     "PAPER_CONTROLLER_PARAMETERS",
     "case_definition",
+    "case_system",
     "generate_case",
     "generate_references",
     "case_system_data",
@@ -379,6 +380,18 @@ def _controller_outputs(out, ise, diagnostics) -> list[float]:
             diagnostics["g_hat_margin"]]
 
 
+def _controller_system() -> dict[str, Any]:
+    return {
+        "experiment": {"start_time": 0.0, "stop_time": _CONTROLLER_STOP, "step_size": _CONTROLLER_STEP,
+                       "output_interval": _CONTROLLER_RECORD_EVERY * _CONTROLLER_STEP,
+                       "algorithm": "jacobi"},
+        "instances": {"player": {"model": PLAYER_MODEL, "parameters": {}},
+                      "controller": {"model": CONTROLLER_MODEL,
+                                     "parameters": dict(PAPER_CONTROLLER_PARAMETERS)}},
+        "connections": [{"from": f"player.{name}", "to": f"controller.{name}"} for name in STATE_NAMES],
+    }
+
+
 def _controller_case(case: CaseDefinition) -> tuple[Trace, Trace, dict[str, Any]]:
     # the recorded states: the paper's closed loop with another design
     source_plant = dict(PAPER_PLANT_PARAMETERS)
@@ -397,15 +410,8 @@ def _controller_case(case: CaseDefinition) -> tuple[Trace, Trace, dict[str, Any]
         raise RuntimeError(f"{case.name}: source samples do not fall on the controller's steps")
     states = source.state
 
-    controller_values = dict(PAPER_CONTROLLER_PARAMETERS)
-    system = {
-        "experiment": {"start_time": 0.0, "stop_time": _CONTROLLER_STOP, "step_size": _CONTROLLER_STEP,
-                       "output_interval": _CONTROLLER_RECORD_EVERY * _CONTROLLER_STEP,
-                       "algorithm": "jacobi"},
-        "instances": {"player": {"model": PLAYER_MODEL, "parameters": {}},
-                      "controller": {"model": CONTROLLER_MODEL, "parameters": controller_values}},
-        "connections": [{"from": f"player.{name}", "to": f"controller.{name}"} for name in STATE_NAMES],
-    }
+    system = _controller_system()
+    controller_values = system["instances"]["controller"]["parameters"]
     controller = RNFCController(controller_parameters_from_fmu(controller_values),
                                 reference=ReferenceTrajectory.paper())
     rows = [_controller_outputs(controller.control(times[0], states[0]), (0.0, 0.0),
@@ -460,6 +466,20 @@ def _closed_loop_case(case: CaseDefinition) -> tuple[Trace, None, dict[str, Any]
     settings = {"generator": "fmu_src.closed_loop.simulate_sampled", "system": system,
                 "validation": {**TIGHT, "prefix": None}}
     return Trace.from_columns(time, columns), None, settings
+
+
+def case_system(name: str) -> dict[str, Any]:
+    """``settings["system"]`` of case ``name``, without running its generator.
+
+    Experiment, instances (FMU model name and start values) and connections
+    of the co-simulation that must reproduce the case's reference trace.
+    """
+    case = case_definition(name)
+    if case.kind in ("plant-sampled", "plant-exact"):
+        return _plant_system(case, exact=case.kind == "plant-exact")
+    if case.kind == "controller":
+        return _controller_system()
+    return _closed_loop_system(case.rho)
 
 
 def _options(case: CaseDefinition, reference: Trace, settings: Mapping[str, Any]) -> ExperimentOptions:
