@@ -131,9 +131,18 @@ def time_paper_loop(fmu_dir: Path, *, stop_time: float = 2.0) -> float:
     return time_master(system.replace(stop_time=stop_time))
 
 
-def time_monolithic(*, stop_time: float = 2.0) -> float:  # pragma: no cover - hook
-    """Hook: the monolithic sampled simulation at the same h (fmu_src/closed_loop.py, the lead's)."""
-    raise NotImplementedError("monolithic reference timing is added by the lead")
+def time_monolithic(*, stop_time: float = 2.0) -> float:
+    """Wall time of the monolithic sampled simulation of the same loop, scheme and h."""
+    from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
+
+    scheme = SamplingScheme(step_size=5e-4, stop_time=stop_time, coupling="gauss-seidel",
+                            record_every=10)  # paper.toml's output interval of 5 ms
+    start = time.perf_counter()
+    trace = simulate_sampled(ClosedLoopSetup(), scheme)
+    seconds = time.perf_counter() - start
+    if not trace.completed:
+        raise RuntimeError(trace.message)
+    return seconds
 
 
 def main(argv=None) -> int:
@@ -165,9 +174,17 @@ def main(argv=None) -> int:
     for name, seconds in best.items():
         print(f"| {name} | {seconds:.4f} | {seconds / fmu_steps * 1e6:.2f} | {seconds / reference:.3f} |")
     if args.paper is not None:
-        seconds = time_paper_loop(args.paper)
-        print(f"\nco-simulated paper loop, 2 s at h = 0.5 ms (4000 steps): {seconds:.3f} s "
-              f"({seconds / 4000 * 1e6:.1f} us per base step); monolithic: see the lead's hook")
+        cosim_best = mono_best = float("inf")
+        time_paper_loop(args.paper, stop_time=0.1)  # warm-up: extraction, imports
+        for _ in range(args.repeat):  # interleaved, so both see the same machine load
+            cosim_best = min(cosim_best, time_paper_loop(args.paper))
+            mono_best = min(mono_best, time_monolithic())
+        print(f"\n# paper loop, 2 s at h = 0.5 ms (4000 base steps), Gauss-Seidel, best of {args.repeat}")
+        print("| loop | total (s) | per base step (us) | ratio to monolithic |")
+        print("|---|---|---|---|")
+        for name, seconds in (("co-simulation (2 FMUs, master)", cosim_best),
+                              ("monolithic sampled (fmu_src.closed_loop)", mono_best)):
+            print(f"| {name} | {seconds:.3f} | {seconds / 4000 * 1e6:.1f} | {seconds / mono_best:.3f} |")
     return 0
 
 
