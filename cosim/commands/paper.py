@@ -1,12 +1,113 @@
-"""Placeholder: this sub-command is not implemented yet."""
-HELP = "(not implemented yet)"
+"""``rnfc-cosim paper``: reproduce the paper's section 6 through the co-simulation master.
+
+Builds the FMUs if they are missing or stale, co-simulates rho = 0.04, 0.08, 0.12 (and
+0.15, and the ablation cases), and writes fig4_q1.png, fig5_q2.png, fig6_ise.png,
+summary.md, summary.csv, conditioning.csv, traces/*.npz and manifest.json.
+Exit status: 0 when every run completed, 1 when one did not (its files are written and
+marked partial), 2 for bad options.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ..errors import SimulationError
+
+HELP = "reproduce the paper's experiment (Fig. 4-6, summary, ablation) through the master"
+
+_log = logging.getLogger(__name__)
 
 
-def configure(parser):
-    pass
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {text}")
+    return value
 
 
-def main(args):
-    import sys
-    print("rnfc-cosim: this command is not implemented yet", file=sys.stderr)
-    return 2
+def _jobs(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from ..experiments.paper import PaperSettings
+
+    defaults = PaperSettings()
+    parser.add_argument("--out", type=Path, default=defaults.out_dir, metavar="DIR",
+                        help=f"output folder (default: {defaults.out_dir})")
+    parser.add_argument("--fmu-dir", type=Path, default=defaults.fmu_dir, metavar="DIR",
+                        help=f"where the FMUs are (re)built when missing or stale (default: {defaults.fmu_dir})")
+    parser.add_argument("--config", type=Path, default=None, metavar="TOML",
+                        help="system description (default: the project's experiments/paper.toml)")
+    parser.add_argument("--step-size", type=_positive_float, default=defaults.step_size, metavar="S",
+                        help=f"communication step h in s (default: {defaults.step_size:g})")
+    parser.add_argument("--stop-time", type=_positive_float, default=defaults.stop_time, metavar="S",
+                        help=f"end time in s (default: {defaults.stop_time:g})")
+    parser.add_argument("--rho", type=_positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
+                        help="attenuation levels of the figures (default: 0.04 0.08 0.12)")
+    parser.add_argument("--extra-rho", type=_positive_float, nargs="*", default=list(defaults.extra_rhos),
+                        metavar="RHO", help="further levels, in the summary only (default: 0.15; "
+                                            "give the option without values for none)")
+    parser.add_argument("--no-ablation", action="store_true", help="skip the ablation cases")
+    parser.add_argument("--ablation-rho", type=_positive_float, default=defaults.ablation_rho, metavar="RHO",
+                        help=f"rho of the ablation cases (default: {defaults.ablation_rho:g})")
+    parser.add_argument("--better-width", type=_positive_float, default=defaults.better_width, metavar="W",
+                        help=f"mf_width of the better-conditioned ablation case (default: {defaults.better_width:g})")
+    parser.add_argument("--settle-time", type=float, default=defaults.settle_time, metavar="S",
+                        help=f"max |e| is taken from this time on, in s (default: {defaults.settle_time:g})")
+    parser.add_argument("--output-interval", type=_positive_float, default=None, metavar="S",
+                        help="recording interval in s, a multiple of h (default: every step)")
+    parser.add_argument("--jobs", type=_jobs, default=defaults.jobs, metavar="N",
+                        help=f"worker processes (default: {defaults.jobs})")
+
+
+def _command(settings) -> list[str]:
+    """The command line that reproduces `settings` (recorded in the outputs)."""
+    words = ["rnfc-cosim", "paper", "--out", str(settings.out_dir), "--fmu-dir", str(settings.fmu_dir)]
+    if settings.config is not None:
+        words += ["--config", str(settings.config)]
+    words += ["--step-size", f"{settings.step_size:g}", "--stop-time", f"{settings.stop_time:g}",
+              "--rho", *(f"{rho:g}" for rho in settings.rhos),
+              "--extra-rho", *(f"{rho:g}" for rho in settings.extra_rhos)]
+    if not settings.ablation:
+        words.append("--no-ablation")
+    else:
+        words += ["--ablation-rho", f"{settings.ablation_rho:g}", "--better-width", f"{settings.better_width:g}"]
+    words += ["--settle-time", f"{settings.settle_time:g}"]
+    if settings.output_interval is not None:
+        words += ["--output-interval", f"{settings.output_interval:g}"]
+    words += ["--jobs", str(settings.jobs)]
+    return words
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..experiments.paper import PaperSettings, check_paper_settings, run_paper
+
+    settings = PaperSettings(
+        out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, step_size=args.step_size,
+        stop_time=args.stop_time, rhos=tuple(args.rho), extra_rhos=tuple(args.extra_rho),
+        ablation=not args.no_ablation, ablation_rho=args.ablation_rho, better_width=args.better_width,
+        settle_time=args.settle_time, output_interval=args.output_interval, jobs=args.jobs)
+    check_paper_settings(settings)  # UsageError -> exit 2 (cosim.cli)
+    try:
+        result = run_paper(settings, progress=None, command=_command(settings))
+    except (OSError, RuntimeError, SimulationError) as exc:
+        _log.error("the paper's experiment failed: %s", exc)
+        return 1
+    for role in ("fig4", "fig5", "fig6", "summary_md", "summary_csv"):
+        print(result.files[role])
+    if not result.completed:
+        failed = [s.run.case.name for s in result.summaries if not s.run.completed]
+        _log.error("runs did not complete (files written, marked partial): %s", ", ".join(failed))
+        return 1
+    return 0

@@ -1,12 +1,83 @@
-"""Placeholder: this sub-command is not implemented yet."""
-HELP = "(not implemented yet)"
+"""``rnfc-cosim step-study``: sweep the communication step for each rho and find the largest stable one.
+
+Writes step_study.png, step_study.md, step_study.csv (every run), limits.csv and
+manifest.json.  Exit status: 0 when the study ran (unstable steps are findings, not
+failures), 1 when it could not run, 2 for bad options.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ..errors import SimulationError
+from .paper import _jobs, _positive_float
+
+HELP = "sweep the communication step per rho: largest stable step and error growth (plot and tables)"
+
+_log = logging.getLogger(__name__)
 
 
-def configure(parser):
-    pass
+def _milliseconds(text: str) -> float:
+    return _positive_float(text) * 1e-3
 
 
-def main(args):
-    import sys
-    print("rnfc-cosim: this command is not implemented yet", file=sys.stderr)
-    return 2
+def configure(parser: argparse.ArgumentParser) -> None:
+    from ..experiments.step_study import StepStudySettings
+
+    defaults = StepStudySettings()
+    parser.add_argument("--out", type=Path, default=defaults.out_dir, metavar="DIR",
+                        help=f"output folder (default: {defaults.out_dir})")
+    parser.add_argument("--fmu-dir", type=Path, default=defaults.fmu_dir, metavar="DIR",
+                        help=f"where the FMUs are (re)built when missing or stale (default: {defaults.fmu_dir})")
+    parser.add_argument("--config", type=Path, default=None, metavar="TOML",
+                        help="system description (default: the project's experiments/paper.toml)")
+    parser.add_argument("--rho", type=_positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
+                        help="attenuation levels (default: 0.04 0.08 0.12)")
+    parser.add_argument("--steps", type=_milliseconds, nargs="+", default=list(defaults.steps), metavar="MS",
+                        help="grid of communication steps in ms, run through the master "
+                             "(default: " + " ".join(f"{s * 1e3:g}" for s in defaults.steps) + ")")
+    parser.add_argument("--stop-time", type=_positive_float, default=defaults.stop_time, metavar="S",
+                        help=f"end time of every run in s (default: {defaults.stop_time:g})")
+    parser.add_argument("--settle-time", type=float, default=defaults.settle_time, metavar="S",
+                        help=f"max |e| is taken from this time on, in s (default: {defaults.settle_time:g})")
+    parser.add_argument("--error-limit", type=_positive_float, default=defaults.error_limit, metavar="RAD",
+                        help=f"a completed run with max |e| after the settle time above this is unstable "
+                             f"(default: {defaults.error_limit:g})")
+    parser.add_argument("--no-bisect", action="store_true",
+                        help="grid only: no bisection (monolithic loop) and no confirmation runs")
+    parser.add_argument("--rel-tol", type=_positive_float, default=defaults.rel_tol, metavar="FRACTION",
+                        help=f"bisect until the bracket is this narrow, relative (default: {defaults.rel_tol:g})")
+    parser.add_argument("--jobs", type=_jobs, default=defaults.jobs, metavar="N",
+                        help=f"worker processes for the master runs (default: {defaults.jobs})")
+
+
+def _command(settings) -> list[str]:
+    words = ["rnfc-cosim", "step-study", "--out", str(settings.out_dir), "--fmu-dir", str(settings.fmu_dir)]
+    if settings.config is not None:
+        words += ["--config", str(settings.config)]
+    words += ["--rho", *(f"{rho:g}" for rho in settings.rhos),
+              "--steps", *(f"{step * 1e3:g}" for step in settings.steps),
+              "--stop-time", f"{settings.stop_time:g}", "--settle-time", f"{settings.settle_time:g}",
+              "--error-limit", f"{settings.error_limit:g}", "--rel-tol", f"{settings.rel_tol:g}"]
+    if not settings.bisect:
+        words.append("--no-bisect")
+    return words + ["--jobs", str(settings.jobs)]
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..experiments.step_study import StepStudySettings, check_step_study_settings, run_step_study
+
+    settings = StepStudySettings(
+        out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, rhos=tuple(args.rho), steps=tuple(args.steps),
+        stop_time=args.stop_time, settle_time=args.settle_time, error_limit=args.error_limit,
+        bisect=not args.no_bisect, rel_tol=args.rel_tol, jobs=args.jobs)
+    check_step_study_settings(settings)  # UsageError -> exit 2 (cosim.cli)
+    try:
+        result = run_step_study(settings, progress=None, command=_command(settings))
+    except (OSError, RuntimeError, SimulationError) as exc:
+        _log.error("the step study failed: %s", exc)
+        return 1
+    for role in ("plot", "table_md", "points_csv", "limits_csv"):
+        print(result.files[role])
+    return 0

@@ -1,0 +1,146 @@
+"""The report figures (matplotlib with the Agg backend, 150 dpi, written atomically).
+
+In the manner of the paper's Fig. 4-6: reference solid, response dashed, one panel per
+attenuation level, axes labelled with units.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..results import atomic_write_bytes
+
+__all__ = ["tracking_figure", "ise_figure", "step_study_figure", "DPI"]
+
+#: resolution of every figure (dots per inch)
+DPI = 150
+
+_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    _pyplot().close(fig)
+    atomic_write_bytes(Path(path), buffer.getvalue())
+    return Path(path)
+
+
+def _partial_note(run) -> str:
+    if run.completed:
+        return ""
+    if not len(run.data):
+        return " [FAILED: no samples]"
+    return f" [PARTIAL: stopped at t = {float(run.data['time'][-1]):.3g} s]"
+
+
+def tracking_figure(runs: Sequence, *, joint: int, path: Path) -> Path:
+    """Fig. 4 (joint 1) or Fig. 5 (joint 2): ``q_i`` (dashed) against ``qd_i`` (solid) per rho.
+
+    Parameters
+    ----------
+    runs : sequence of CaseRun
+        One panel each, top to bottom.
+    joint : {1, 2}
+    path : Path
+        The PNG to write.
+
+    Notes
+    -----
+    ``qd_i`` is the controller's reference output; each row holds the sample taken at
+    the start of the step that ended at the row's time (see
+    :mod:`cosim.experiments.metrics`), so it is drawn at that instant.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(runs), 1, figsize=(8.0, 2.2 * len(runs) + 1.0), sharex=True,
+                             squeeze=False, constrained_layout=True)
+    for k, (ax, run) in enumerate(zip(axes[:, 0], runs)):
+        data = run.data
+        step = run.manifest["configuration"]["experiment"]["step_size"]
+        reference_time = np.array(data["time"], dtype=float)
+        reference_time[1:] -= step
+        ax.plot(reference_time, data[f"controller.qd{joint}"], color="black", linewidth=1.2,
+                label=f"$q_{{d{joint}}}$ (reference)")
+        ax.plot(data["time"], data[f"plant.q{joint}"], color=_COLOURS[k % len(_COLOURS)], linestyle="--",
+                linewidth=1.4, label=f"$q_{joint}$ (response)")
+        ax.set_ylabel(f"$q_{joint}$ (rad)")
+        ax.set_title(f"{run.case.label}{_partial_note(run)}", fontsize=10)
+        ax.grid(True, alpha=0.4)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("time t (s)")
+    fig.suptitle(f"Fig. {3 + joint}: tracking of $q_{{d{joint}}}$ by $q_{joint}$ "
+                 "(co-simulation of the two FMUs)", fontsize=11)
+    return _save(fig, path)
+
+
+def ise_figure(runs: Sequence, *, path: Path) -> Path:
+    """Fig. 6: the running integral of ``e_i^2 dt`` for each rho, one panel per joint."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0), constrained_layout=True)
+    for j, ax in zip((1, 2), axes):
+        for k, run in enumerate(runs):
+            ax.plot(run.data["time"], run.data[f"controller.ise{j}"], color=_COLOURS[k % len(_COLOURS)],
+                    linewidth=1.4, label=f"{run.case.label}{_partial_note(run)}")
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel(f"$\\int_0^t e_{j}^2\\,d\\tau$ (rad$^2$ s)")
+        ax.set_title(f"joint {j}", fontsize=10)
+        ax.grid(True, alpha=0.4)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.suptitle("Fig. 6: running integral of the squared tracking error", fontsize=11)
+    return _save(fig, path)
+
+
+def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
+    """Tracking error against the communication step, per rho, with the stability limits.
+
+    Parameters
+    ----------
+    rows : sequence of StepPoint
+        Runs (``rho``, ``step_size``, ``path``, ``stable``, ``joints``); the stable ones are drawn,
+        master runs joined by lines, monolithic bisection runs as open squares.
+    limits : dict
+        ``{rho: StabilityLimit}``; a vertical line at each largest stable step.
+    path : Path
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2), constrained_layout=True)
+    rhos = sorted({row.rho for row in rows} | set(limits))
+    for k, rho in enumerate(rhos):
+        colour = _COLOURS[k % len(_COLOURS)]
+        points = sorted((row for row in rows if row.rho == rho and row.stable), key=lambda row: row.step_size)
+        master = [row for row in points if row.path == "master"]
+        monolithic = [row for row in points if row.path != "master"]
+        for j, ax in zip((1, 2), axes):
+            ax.plot([row.step_size * 1e3 for row in master],
+                    [row.joints[j - 1].max_abs_error_after_settle for row in master],
+                    marker="o", color=colour, label=f"rho = {rho:g} (master)")
+            if monolithic:
+                ax.plot([row.step_size * 1e3 for row in monolithic],
+                        [row.joints[j - 1].max_abs_error_after_settle for row in monolithic],
+                        marker="s", markerfacecolor="none", linestyle="none", color=colour,
+                        label=f"rho = {rho:g} (bisection, monolithic)")
+            limit = limits.get(rho)
+            if limit is not None and limit.largest_stable is not None:
+                ax.axvline(limit.largest_stable * 1e3, color=colour, linestyle=":", linewidth=1.2)
+    for j, ax in zip((1, 2), axes):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("communication step h (ms)")
+        ax.set_ylabel(f"max $|e_{j}|$ after the settle time (rad)")
+        ax.set_title(f"joint {j} (dotted: largest stable h)", fontsize=10)
+        ax.grid(True, which="both", alpha=0.4)
+        ax.legend(fontsize=8)
+    fig.suptitle("Tracking error against the communication step (unstable steps not drawn)", fontsize=11)
+    return _save(fig, path)

@@ -1,0 +1,233 @@
+"""The paper's system with freshly built FMUs, and running cases of it through the master.
+
+A *case* is the paper's set-up with a few start values changed (``controller.rho``,
+``controller.lambda``, ...).  :func:`run_cases` co-simulates a list of cases with
+:func:`cosim.simulate` in worker processes (``jobs`` at a time).
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..system import SystemDescription, load_system, system_from_dict
+
+__all__ = ["Case", "CaseRun", "find_paper_config", "ensure_fmus", "paper_system", "run_cases"]
+
+_log = logging.getLogger(__name__)
+
+#: where the paper's system description is looked for, in order (package data first)
+_CONFIG_CANDIDATES = (
+    Path(__file__).resolve().parents[1] / "data" / "paper.toml",
+    Path(__file__).resolve().parents[2] / "experiments" / "paper.toml",
+)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One co-simulation of the paper's set-up with some start values changed.
+
+    Parameters
+    ----------
+    name : str
+        File-safe identifier, e.g. ``rho_0.04``.
+    label : str
+        Human-readable label for tables and legends.
+    group : str
+        ``"rho"`` (the paper's cases), ``"extra"`` or ``"ablation"``.
+    parameters : tuple of (str, value)
+        Start values as ``("instance.variable", value)`` pairs.
+    step_size : float or None
+        Communication step h (s) for this case; None keeps the system's.
+    """
+
+    name: str
+    label: str
+    group: str
+    parameters: tuple[tuple[str, Any], ...] = ()
+    step_size: float | None = None
+
+    def parameter(self, qualified_name: str, default: Any = None) -> Any:
+        """The value this case sets for `qualified_name`, or `default`."""
+        return dict(self.parameters).get(qualified_name, default)
+
+
+@dataclass(frozen=True, eq=False)
+class CaseRun:
+    """The outcome of one case.
+
+    Attributes
+    ----------
+    case : Case
+    data : numpy structured array, shape (samples,)
+        ``time`` (s) and the recorded ``instance.variable`` columns.
+    completed : bool
+        Whether the run reached its stop time.
+    error : str
+        Why it did not (empty when completed).
+    wall_time : float
+        Seconds the co-simulation took (instantiation to freeing).
+    manifest : dict
+        The run.json content of :func:`cosim.results.manifest` (provenance).
+    """
+
+    case: Case
+    data: np.ndarray
+    completed: bool
+    error: str
+    wall_time: float
+    manifest: dict
+
+
+def find_paper_config(config: str | Path | None = None) -> Path:
+    """The paper's system description: `config` if given, else the project's ``paper.toml``.
+
+    Raises
+    ------
+    ConfigError
+        If the file does not exist.
+    """
+    if config is not None:
+        path = Path(config)
+        if not path.is_file():
+            raise ConfigError("configuration file does not exist", source=str(path))
+        return path
+    for candidate in _CONFIG_CANDIDATES:
+        if candidate.is_file():
+            return candidate
+    raise ConfigError("the paper's system description was not found; looked for "
+                      + ", ".join(str(c) for c in _CONFIG_CANDIDATES) + " (give --config PATH)")
+
+
+def ensure_fmus(fmu_dir: str | Path) -> dict[str, Path]:
+    """Build both FMUs into `fmu_dir` if they are missing or their sources changed.
+
+    Returns
+    -------
+    dict
+        ``{"PendulumPlant": Path, "RNFCController": Path}``.
+    """
+    from ..fmu_build import build_fmus
+
+    return build_fmus(Path(fmu_dir))
+
+
+def paper_system(fmu_paths: dict[str, Path], *, config: str | Path | None = None,
+                 step_size: float | None = None, stop_time: float | None = None,
+                 output_interval: float | None = None) -> SystemDescription:
+    """The paper's system description, running the FMUs at `fmu_paths`.
+
+    Parameters
+    ----------
+    fmu_paths : dict
+        ``{"PendulumPlant": path, "RNFCController": path}``; they replace the FMU paths
+        of the configuration file (so the command works from any directory).
+    config : path, optional
+        The system description (default: the project's ``paper.toml``).
+    step_size, stop_time : float, optional
+        Base communication step h (s) and end time (s); None keeps the file's values.
+    output_interval : float, optional
+        Recording interval (s); None records every base step.
+
+    Raises
+    ------
+    ConfigError
+        For a missing file or a broken rule (e.g. a stop time that is not a whole
+        number of steps, checked by the caller's own validation first).
+    """
+    path = find_paper_config(config)
+    system = load_system(path, fmu_paths={"plant": Path(fmu_paths["PendulumPlant"]).resolve(),
+                                          "controller": Path(fmu_paths["RNFCController"]).resolve()})
+    changes: dict[str, Any] = {}
+    if step_size is not None:
+        changes["step_size"] = float(step_size)
+    if stop_time is not None:
+        changes["stop_time"] = float(stop_time)
+    changes["output_interval"] = None if output_interval is None else float(output_interval)
+    if system.algorithm != "gauss-seidel":
+        _log.warning("%s uses the %s algorithm; the paper's runs are meant for Gauss-Seidel "
+                     "(controller, plant)", path, system.algorithm)
+    return system.replace(**changes)
+
+
+def _case_system(system: SystemDescription, case: Case) -> SystemDescription:
+    if case.step_size is not None:  # recorded at every step of its own size
+        system = system.replace(step_size=float(case.step_size), output_interval=None)
+    return system.with_parameters(dict(case.parameters), key=f"case {case.name}")
+
+
+def _run_one(config: dict, source: str | None, case: Case) -> CaseRun:
+    """Worker: build the system from its resolved configuration and co-simulate `case`."""
+    from ..api import simulate
+    from ..results import manifest
+
+    system = _case_system(system_from_dict(config, source=source), case)
+    result = simulate(system, progress=False)
+    return CaseRun(case=case, data=result.data, completed=result.completed,
+                   error="" if result.error is None else str(result.error),
+                   wall_time=result.wall_time, manifest=manifest(result))
+
+
+def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1,
+              progress: bool | None = None, description: str = "cases") -> list[CaseRun]:
+    """Co-simulate every case through the master; results in the order of `cases`.
+
+    Parameters
+    ----------
+    system : SystemDescription
+        The base set-up (step size, stop time and FMUs already chosen).
+    cases : sequence of Case
+    jobs : int
+        Worker processes (>= 1).
+    progress : bool or None
+        A progress bar over the cases on stderr: True, False, or None for "when stderr
+        is a terminal".
+    description : str
+        Label of the progress bar.
+
+    Raises
+    ------
+    ConfigError
+        If a case sets an unknown variable or a value of the wrong type (checked before
+        anything runs).
+    """
+    for case in cases:  # every case's settings are checked before the first run
+        _case_system(system, case)
+    config = system.to_dict()
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = None
+    if show:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cases), desc=description, unit="run", file=sys.stderr)
+    runs: dict[int, CaseRun] = {}
+    # Worker processes, also for jobs = 1: the FMUs' code then never enters this process's
+    # sys.modules, where another build of the same FMU may already be loaded.
+    context = multiprocessing.get_context("spawn")
+    try:
+        with context.Pool(processes=max(1, min(jobs, len(cases)))) as pool:
+            pending = [(index, pool.apply_async(_run_one, (config, system.source, case)))
+                       for index, case in enumerate(cases)]
+            for index, handle in pending:
+                runs[index] = _finish(handle.get(), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [runs[index] for index in range(len(cases))]
+
+
+def _finish(run: CaseRun, bar) -> CaseRun:
+    if run.completed:
+        _log.info("%s: completed in %.1f s", run.case.name, run.wall_time)
+    else:
+        _log.error("%s: did not complete: %s", run.case.name, run.error)
+    if bar is not None:
+        bar.set_postfix_str(run.case.name)
+        bar.update(1)
+    return run

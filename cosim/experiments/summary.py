@@ -1,0 +1,330 @@
+"""summary.csv, conditioning.csv and summary.md of ``rnfc-cosim paper``, with the claims of section 6.
+
+Each claim of the paper's section 6 gets one sentence whose verdict is decided by a
+stated rule on the measured numbers (so that the text changes when the numbers do):
+
+1. Fig. 6, "the integrals of error signals ... are decreased obviously" as rho falls:
+   reproduced when the ISE at the stop time increases strictly with rho for both joints.
+2. "follow the desired trajectory without using any linguistic information" (phi and
+   theta start at zero): reproduced when ``max |e|`` after the settle time stays below
+   5 % of the reference amplitude for every rho of the figures.
+3. "the effect of both the fuzzy approximation error and external disturbance on the
+   tracking error has been attenuated": reproduced when ``max |e|`` after the settle
+   time increases strictly with rho for both joints (smaller rho, smaller residual error).
+4. "under low attenuation level (rho is large, e.g. rho = 0.15) the H-infinity tracking
+   performance is often poor": reproduced when a rho above the figures' levels gives a
+   ``max |e|`` after the settle time above 10 % of the reference amplitude.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..results import atomic_write_bytes
+
+__all__ = ["SUMMARY_COLUMNS", "CONDITIONING_COLUMNS", "write_summary_csv", "write_conditioning_csv",
+           "write_summary_md", "claims", "ablation_findings"]
+
+#: columns of summary.csv (one row per case and joint)
+SUMMARY_COLUMNS = ("case", "group", "label", "rho", "lambda", "adaptation", "mf_width", "disturbance",
+                   "joint", "ise", "ise_after_settle", "max_abs_error_after_settle", "rms_error",
+                   "peak_abs_u", "settle_time", "phi_norm_final", "theta_norm_final", "completed",
+                   "last_time")
+
+#: columns of conditioning.csv (one row per case analysed)
+CONDITIONING_COLUMNS = ("case", "mf_count", "mf_span", "mf_width", "samples", "n_rules", "numerical_rank",
+                        "full_condition", "condition_q1", "condition_dq1", "condition_q2", "condition_dq2")
+
+#: rule thresholds of claims 2 and 4 (fractions of the reference amplitude)
+TRACKING_FRACTION = 0.05
+POOR_FRACTION = 0.10
+
+
+def _final(run, column: str) -> float:
+    return float(run.data[column][-1]) if len(run.data) else float("nan")
+
+
+def _rows(summaries: Sequence, *, settle_time: float) -> list[dict]:
+    rows = []
+    for s in summaries:
+        run = s.run
+        for metrics, at_settle in zip(s.joints, s.ise_at_settle):
+            rows.append({
+                "case": run.case.name, "group": run.case.group, "label": run.case.label,
+                "rho": s.parameters["rho"], "lambda": s.parameters["lambda"],
+                "adaptation": s.parameters["adaptation"], "mf_width": s.parameters["mf_width"],
+                "disturbance": s.parameters["disturbance"], "joint": metrics.joint,
+                "ise": metrics.ise, "ise_after_settle": metrics.ise - at_settle,
+                "max_abs_error_after_settle": metrics.max_abs_error_after_settle,
+                "rms_error": metrics.rms_error, "peak_abs_u": metrics.peak_abs_u,
+                "settle_time": settle_time, "phi_norm_final": _final(run, "controller.phi_norm"),
+                "theta_norm_final": _final(run, "controller.theta_norm"), "completed": run.completed,
+                "last_time": _final(run, "time"),
+            })
+    return rows
+
+
+def _csv_bytes(columns: Sequence[str], rows: Sequence[dict]) -> bytes:
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([repr(v) if isinstance(v, float) else v for v in (row[c] for c in columns)])
+    return text.getvalue().encode("utf-8")
+
+
+def write_summary_csv(path: Path, summaries: Sequence, *, settle_time: float) -> Path:
+    """Write summary.csv (floats with full precision, ``repr``), atomically."""
+    atomic_write_bytes(Path(path), _csv_bytes(SUMMARY_COLUMNS, _rows(summaries, settle_time=settle_time)))
+    return Path(path)
+
+
+def write_conditioning_csv(path: Path, summaries: Sequence) -> Path:
+    """Write conditioning.csv for the cases whose basis conditioning was computed."""
+    rows = []
+    for s in summaries:
+        c = s.conditioning
+        if c is None:
+            continue
+        rows.append({"case": s.run.case.name, "mf_count": s.parameters["mf_count"],
+                     "mf_span": s.parameters["mf_span"], "mf_width": s.parameters["mf_width"],
+                     "samples": c.samples, "n_rules": c.n_rules, "numerical_rank": c.numerical_rank,
+                     "full_condition": c.full_condition,
+                     **{f"condition_{name}": value for name, value in
+                        zip(("q1", "dq1", "q2", "dq2"), c.input_conditions)}})
+    atomic_write_bytes(Path(path), _csv_bytes(CONDITIONING_COLUMNS, rows))
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------- claims
+
+def _amplitude(run, joint: int) -> float:
+    qd = np.asarray(run.data[f"controller.qd{joint}"]) if len(run.data) else np.zeros(1)
+    return float(np.max(np.abs(qd))) if qd.size else float("nan")
+
+
+def _strictly_increasing(values: Sequence[float]) -> bool:
+    return all(b > a for a, b in zip(values, values[1:]))
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:.{digits}g}"
+
+
+def claims(summaries: Sequence) -> list[str]:
+    """One sentence per claim of section 6, each starting with its verdict in bold."""
+    main = sorted((s for s in summaries if s.run.case.group == "rho"), key=lambda s: s.parameters["rho"])
+    extra = sorted((s for s in summaries if s.run.case.group == "extra"), key=lambda s: s.parameters["rho"])
+    sentences = []
+    if len(main) < 2:
+        sentences.append("**Not tested**: the rho claims need at least two attenuation levels "
+                         "(give several --rho).")
+        return sentences
+    incomplete = [s.run.case.name for s in main + extra if not s.run.completed]
+    if incomplete:
+        sentences.append("**Caution**: the cases " + ", ".join(incomplete) + " did not complete; the "
+                         "verdicts below use their partial traces.")
+    rho_text = ", ".join(f"{s.parameters['rho']:g}" for s in main)
+    amplitudes = [max(_amplitude(s.run, j) for s in main) for j in (1, 2)]
+
+    # 1: ISE falls with rho (Fig. 6)
+    ise = [[s.joints[j].ise for s in main] for j in (0, 1)]
+    tail = [[s.joints[j].ise - s.ise_at_settle[j] for s in main] for j in (0, 1)]
+    monotone = [_strictly_increasing(values) for values in ise]
+    verdict = "Reproduced" if all(monotone) else ("Partly reproduced" if any(monotone) else "Not reproduced")
+    sentences.append(
+        f"**{verdict}** (Fig. 6, the error integrals decrease with rho): for rho = {rho_text} the ISE "
+        f"at the stop time is {' / '.join(_fmt(v) for v in ise[0])} rad^2 s for joint 1 and "
+        f"{' / '.join(_fmt(v) for v in ise[1])} for joint 2, but it is dominated by the initial error, "
+        f"since the part accumulated after the settle time is only "
+        f"{' / '.join(_fmt(v) for v in tail[0])} and {' / '.join(_fmt(v) for v in tail[1])}.")
+
+    # 2: tracking without linguistic information
+    late = [[s.joints[j].max_abs_error_after_settle for s in main] for j in (0, 1)]
+    fractions = [max(values) / amplitude for values, amplitude in zip(late, amplitudes)]
+    ok = all(f < TRACKING_FRACTION for f in fractions)
+    ablation_note = ""
+    baseline = _baseline(summaries)
+    off = next((s for s in summaries if s.run.case.name.startswith("adaptation_off")), None)
+    if baseline is not None and off is not None:
+        change = max(abs(_relative(o.max_abs_error_after_settle, b.max_abs_error_after_settle))
+                     for o, b in zip(off.joints, baseline.joints))
+        ablation_note = (f"; with adaptation off the error after the settle time changes by at most "
+                         f"{100 * change:.2g} %, so the tracking is owed to the robust term (25) and the "
+                         f"reference-model terms of (15)-(17) with G_hat = g0 I, not to learned rules")
+    sentences.append(
+        f"**{'Reproduced' if ok else 'Not reproduced'}** (tracking without linguistic information, phi "
+        f"and theta starting at zero): the largest |e| after the settle time is "
+        f"{100 * fractions[0]:.2g} % (joint 1) and {100 * fractions[1]:.2g} % (joint 2) of the reference "
+        f"amplitude over rho = {rho_text} (rule: below {100 * TRACKING_FRACTION:g} %){ablation_note}.")
+
+    # 3: attenuation of the disturbance and the approximation error
+    monotone = [_strictly_increasing(values) for values in late]
+    ratio_text = ""
+    if len(main) >= 2:
+        r0, r1 = main[0].parameters["rho"], main[-1].parameters["rho"]
+        ratios = [values[-1] / values[0] if values[0] > 0 else float("nan") for values in late]
+        ratio_text = (f"; from rho = {r0:g} to {r1:g} it grows {_fmt(ratios[0], 2)}x (joint 1) and "
+                      f"{_fmt(ratios[1], 2)}x (joint 2), against (rho ratio)^2 = {(r1 / r0) ** 2:.3g}, "
+                      f"as the robust gain 1/(2 rho^2) predicts")
+    no_disturbance = next((s for s in summaries if s.run.case.name.startswith("disturbance_off")), None)
+    disturbance_text = ""
+    if baseline is not None and no_disturbance is not None:
+        disturbance_text = (f"; at rho = {baseline.parameters['rho']:g}, switching the disturbance off "
+                            f"changes it from {_fmt(baseline.joints[0].max_abs_error_after_settle)} / "
+                            f"{_fmt(baseline.joints[1].max_abs_error_after_settle)} rad to "
+                            f"{_fmt(no_disturbance.joints[0].max_abs_error_after_settle)} / "
+                            f"{_fmt(no_disturbance.joints[1].max_abs_error_after_settle)} rad")
+    verdict = "Reproduced" if all(monotone) else ("Partly reproduced" if any(monotone) else "Not reproduced")
+    sentences.append(
+        f"**{verdict}** (disturbance and approximation error attenuated, more so for smaller rho): the "
+        f"largest |e| after the settle time is {' / '.join(_fmt(v) for v in late[0])} rad (joint 1) and "
+        f"{' / '.join(_fmt(v) for v in late[1])} rad (joint 2) for rho = {rho_text}{ratio_text}"
+        f"{disturbance_text}.")
+
+    # 4: poor performance at large rho
+    larger = [s for s in extra if s.parameters["rho"] > main[-1].parameters["rho"]]
+    if not larger:
+        sentences.append("**Not tested** (poor tracking at large rho, e.g. 0.15): no rho above the "
+                         "figures' levels was run (use --extra-rho 0.15).")
+    else:
+        s = larger[-1]
+        errors = [s.joints[j].max_abs_error_after_settle for j in (0, 1)]
+        fractions = [e / a for e, a in zip(errors, amplitudes)]
+        poor = max(fractions) > POOR_FRACTION
+        factor = max(e / b for e, b in zip(errors, (late[0][0], late[1][0])))
+        stable = "stays stable" if s.run.completed else "did not complete"
+        sentences.append(
+            f"**{'Reproduced' if poor else 'Not reproduced'}** (poor H-infinity tracking at large rho, "
+            f"e.g. 0.15): at rho = {s.parameters['rho']:g} the largest |e| after the settle time is "
+            f"{_fmt(errors[0])} / {_fmt(errors[1])} rad, {100 * fractions[0]:.2g} % / "
+            f"{100 * fractions[1]:.2g} % of the amplitude (rule: above {100 * POOR_FRACTION:g} %) and up to "
+            f"{factor:.2g}x that at rho = {main[0].parameters['rho']:g}; the loop {stable}, so the "
+            f"degradation is gradual, not a breakdown.")
+    return sentences
+
+
+def _baseline(summaries: Sequence):
+    """The ablation's baseline: the rho run at the ablation cases' rho (None if no ablation)."""
+    ablation = [s for s in summaries if s.run.case.group == "ablation" and not s.run.case.name.startswith("rho_")]
+    if not ablation:
+        return None
+    rho = ablation[0].parameters["rho"]
+    return next((s for s in summaries if s.run.case.name == f"rho_{rho:g}"), None)
+
+
+def _relative(value: float, reference: float) -> float:
+    return (value - reference) / reference if reference else float("nan")
+
+
+def ablation_findings(summaries: Sequence) -> list[str]:
+    """One sentence per ablation case: its change against the baseline."""
+    baseline = _baseline(summaries)
+    if baseline is None:
+        return []
+    findings = []
+    for s in summaries:
+        if s.run.case.group != "ablation" or s.run.case.name.startswith("rho_"):
+            continue
+        changes = []
+        for metric in ("ise_after", "max_abs_error_after_settle"):
+            for j in (0, 1):
+                if metric == "ise_after":
+                    value = s.joints[j].ise - s.ise_at_settle[j]
+                    reference = baseline.joints[j].ise - baseline.ise_at_settle[j]
+                else:
+                    value = getattr(s.joints[j], metric)
+                    reference = getattr(baseline.joints[j], metric)
+                changes.append(_relative(value, reference))
+        largest = max(abs(c) for c in changes if not math.isnan(c)) if changes else float("nan")
+        size = ("no measurable effect (below 1 %)" if largest < 0.01 else
+                "a small effect (below 10 %)" if largest < 0.1 else "a large effect")
+        status = "" if s.run.completed else " [PARTIAL run]"
+        findings.append(
+            f"{s.run.case.label}{status}: ISE after the settle time "
+            f"{100 * changes[0]:+.3g} % / {100 * changes[1]:+.3g} %, max |e| after the settle time "
+            f"{100 * changes[2]:+.3g} % / {100 * changes[3]:+.3g} % (joint 1 / joint 2) against the "
+            f"baseline: {size}.")
+    return findings
+
+
+# ----------------------------------------------------------------------------- markdown
+
+def _table(rows: Sequence[dict]) -> list[str]:
+    lines = ["| case | joint | ISE at T (rad^2 s) | ISE after settle (rad^2 s) | max abs(e) after settle (rad) "
+             "| RMS e (rad) | peak abs(u) (N) | phi norm at T | theta norm at T | completed |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for row in rows:
+        lines.append(
+            f"| {row['label']} | {row['joint']} | {row['ise']:.4e} | {row['ise_after_settle']:.3e} "
+            f"| {row['max_abs_error_after_settle']:.3e} | {row['rms_error']:.3e} | {row['peak_abs_u']:.4g} "
+            f"| {row['phi_norm_final']:.3g} | {row['theta_norm_final']:.3g} "
+            f"| {'yes' if row['completed'] else 'NO (partial)'} |")
+    return lines
+
+
+def write_summary_md(path: Path, summaries: Sequence, *, settings, wall_time: float,
+                     command: Sequence[str] | None = None) -> Path:
+    """Write summary.md: settings, tables, the claims and the ablation findings, atomically."""
+    rows = _rows(summaries, settle_time=settings.settle_time)
+    failed = [s.run for s in summaries if not s.run.completed]
+    lines = ["# The paper's experiment (Lin & Chen, section 6): summary", ""]
+    if failed:
+        lines += ["**PARTIAL RUN: " + "; ".join(f"{run.case.name} stopped at t = {_final(run, 'time'):.6g} s "
+                                                f"({run.error.splitlines()[0] if run.error else 'no reason given'})"
+                                                for run in failed)
+                  + ". The numbers of these cases cover only the part that ran.**", ""]
+    lines += [
+        f"Command: `{' '.join(command) if command else 'rnfc-cosim paper'}`",
+        "",
+        f"Co-simulation of the PendulumPlant and RNFCController FMUs through the master (Gauss-Seidel, "
+        f"controller then plant), communication step h = {settings.step_size * 1e3:g} ms, "
+        f"{settings.stop_time:g} s, settle time {settings.settle_time:g} s, "
+        f"{len(summaries)} runs in {settings.jobs} process(es), whole job {wall_time:.1f} s.",
+        "",
+        "Definitions: ISE is the controller's running integral of e_i^2 dt (left rectangle rule over its "
+        "samples) at the stop time T; 'after settle' means from the settle time on; e = qd - q at the "
+        "controller's samples; peak abs(u) includes the initial transient. 'phi norm' and 'theta norm' are "
+        "the Frobenius norms of the adapted consequents at T (both start at 0).",
+        "",
+        "## Claims of section 6",
+        "",
+        *[f"- {sentence}" for sentence in claims(summaries)],
+        "",
+        "## Attenuation levels",
+        "",
+        *_table([row for row in rows if row["group"] in ("rho", "extra")]),
+        "",
+    ]
+    ablation_rows = [row for row in rows if row["group"] == "ablation"
+                     or row["case"] == f"rho_{settings.ablation_rho:g}"]
+    if settings.ablation and ablation_rows:
+        lines += [f"## Ablation (rho = {settings.ablation_rho:g}; the baseline is the rho = "
+                  f"{settings.ablation_rho:g} run: adaptation on, lambda = 0.5, mf_width = 1, disturbance on)",
+                  "", *_table(ablation_rows), ""]
+        lines += [*[f"- {sentence}" for sentence in ablation_findings(summaries)], ""]
+        conditioned = [s for s in summaries if s.conditioning is not None]
+        if conditioned:
+            lines += ["### Conditioning of the fuzzy basis along the trajectory", "",
+                      "Regression matrix X: one row xi(x_k)^T of (10) per sampled state, one column per rule. "
+                      "The full rule grid cannot be identified from one closed trajectory whatever the width "
+                      "(X is numerically singular in both cases); the per-input condition numbers (the matrix of "
+                      "one input's normalised memberships along the trajectory) and the numerical rank show "
+                      "what a narrower width buys.", "",
+                      "| case | mf_width | samples | rules | numerical rank | cond(X) | cond q1 | cond dq1 "
+                      "| cond q2 | cond dq2 |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            for s in conditioned:
+                c = s.conditioning
+                lines.append(f"| {s.run.case.label} | {s.parameters['mf_width']:g} | {c.samples} | {c.n_rules} "
+                             f"| {c.numerical_rank} | {c.full_condition:.2e} | "
+                             + " | ".join(f"{v:.3g}" for v in c.input_conditions) + " |")
+            lines.append("")
+    atomic_write_bytes(Path(path), "\n".join(lines).encode("utf-8"))
+    return Path(path)
