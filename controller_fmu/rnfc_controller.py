@@ -67,6 +67,9 @@ OUTPUTS = (
                  "rad/(N.s2)"),
 )
 
+#: the last outputs, computed from the adapted parameters when first read
+_DIAGNOSTICS = ("phi_norm", "theta_norm", "w_norm", "g_hat_margin")
+
 #: FMI name -> RNFCParameters field (only where they differ)
 _FIELD = {"lambda": "lam"}
 
@@ -186,16 +189,35 @@ class RNFCController(ProjectSlave):
             float(out.u[0]), float(out.u[1]), float(out.yd[0]), float(out.yd[1]),
             float(e[0]), float(e[2]), float(ise[0]), float(ise[1]),
             float(out.robust_term[0]), float(out.robust_term[1]),
-            diagnostics["phi_norm"], diagnostics["theta_norm"], diagnostics["w_norm"],
-            diagnostics["g_hat_margin"],
-        ]
+        ] + ([None] * len(_DIAGNOSTICS) if diagnostics is None
+             else [diagnostics[name] for name in _DIAGNOSTICS])
+
+    def _materialized_outputs(self) -> list[float]:
+        """The outputs with the lazily computed diagnostics filled in (for the FMU state)."""
+        if None in self._outputs:
+            self._fill_diagnostics(self._outputs)
+        return list(self._outputs)
 
     # ------------------------------------------------------------------ outputs
     def _output_getter(self, index: int):
         def getter():
             outputs = self._outputs if self._outputs is not None else self._preview_outputs()
-            return outputs[index]
+            value = outputs[index]
+            if value is None:
+                self._fill_diagnostics(outputs)
+                value = outputs[index]
+            return value
         return getter
+
+    def _fill_diagnostics(self, outputs: list) -> None:
+        """Compute the adaptation diagnostics of a step when they are first read.
+
+        The norms of phi, theta and w cost about a third of a controller step, and a
+        master reads them only at output points; the parameters do not change between
+        the step and the read, so the values are the same as if computed in the step.
+        """
+        diagnostics = self._controller.diagnostics()
+        outputs[-len(_DIAGNOSTICS):] = [diagnostics[name] for name in _DIAGNOSTICS]
 
     def _preview_outputs(self) -> list[float]:
         """``control(t_start, x_in)`` with ise = 0, from the current inputs and parameters."""
@@ -247,7 +269,7 @@ class RNFCController(ProjectSlave):
                 Fmi2Status.discard,
             )
             return False
-        self._outputs = self._output_list(out, controller.ise, controller.diagnostics())
+        self._outputs = self._output_list(out, controller.ise, None)
         return True
 
     # ------------------------------------------------------------------ FMU state
@@ -259,7 +281,7 @@ class RNFCController(ProjectSlave):
             initialized=self._initialized,
             start_time=self._start_time,
             time=self._time,
-            outputs=None if self._outputs is None else list(self._outputs),
+            outputs=None if self._outputs is None else self._materialized_outputs(),
             controller=None if not self._initialized else self._controller.get_state(),
         )
         return state

@@ -195,6 +195,9 @@ class ProjectSlave(Fmi2Slave):
         self._initialized = False
         self._start_time = 0.0
         self._fixed_names: set[str] = set()
+        # value reference -> getter/setter of each Real, for the per-step get_real/set_real
+        self._real_getters: dict[int, Callable] = {}
+        self._real_setters: dict[int, Callable] = {}
 
     # ------------------------------------------------------------------ identity
     def _check_bundle(self) -> None:
@@ -269,6 +272,9 @@ class ProjectSlave(Fmi2Slave):
             self._fixed_names.add(spec.name)
             variable.setter = self._guard_fixed(spec.name, setter)
         self.register_variable(variable, nested=False)
+        if spec.kind == "Real":
+            self._real_getters[variable.value_reference] = variable.getter
+            self._real_setters[variable.value_reference] = variable.setter
 
     def _declare_attribute(self, spec: VariableSpec, convert: Callable) -> None:
         """Declare a parameter or input stored as the attribute of the same FMI name."""
@@ -355,7 +361,12 @@ class ProjectSlave(Fmi2Slave):
 
     @_fmi_boundary("fmi2GetReal")
     def get_real(self, vrs):
-        return super().get_real(vrs)
+        # the per-step path: pythonfmu's own version type-checks every variable on every call
+        getters = self._real_getters
+        try:
+            return [float(getters[vr]()) for vr in vrs]
+        except KeyError:
+            return super().get_real(vrs)  # raises pythonfmu's TypeError for a non-Real
 
     @_fmi_boundary("fmi2GetInteger")
     def get_integer(self, vrs):
@@ -371,7 +382,12 @@ class ProjectSlave(Fmi2Slave):
 
     @_fmi_boundary("fmi2SetReal")
     def set_real(self, vrs, values):
-        return super().set_real(vrs, values)
+        setters = self._real_setters
+        if all(vr in setters for vr in vrs):
+            for vr, value in zip(vrs, values):
+                setters[vr](value)
+            return None
+        return super().set_real(vrs, values)  # raises pythonfmu's TypeError for a non-Real
 
     @_fmi_boundary("fmi2SetInteger")
     def set_integer(self, vrs, values):

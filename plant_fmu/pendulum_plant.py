@@ -123,7 +123,12 @@ class PendulumPlant(ProjectSlave):
     def _output_getter(self, index: int):
         def getter():
             outputs = self._outputs if self._outputs is not None else self._preview_outputs()
-            return outputs[index]
+            value = outputs[index]
+            if value is None:
+                # energy is computed when first read after a step: masters read it only at
+                # output points, and it costs as much as a quarter of the RK4 step
+                value = outputs[index] = float(self._model.energy(self._stepper.x))
+            return value
         return getter
 
     def _initial_state(self) -> list[float]:
@@ -155,7 +160,7 @@ class PendulumPlant(ProjectSlave):
 
     def _publish(self) -> None:
         x = self._stepper.x
-        self._outputs = [float(value) for value in x] + [float(self._model.energy(x))]
+        self._outputs = [float(value) for value in x] + [None]  # energy: see _output_getter
 
     # ------------------------------------------------------------------ initialisation
     def _initialize(self) -> None:
