@@ -5,7 +5,7 @@ communication step h it makes the sampled loop unstable beyond roughly 1 ms at
 rho = 0.04 (NOTES.md section 3).  For each rho the study
 
 1. co-simulates the paper's set-up **through the master** at every step of a grid
-   (default 0.5 to 16 ms) and records the error numbers of the summary;
+   (default 0.5 to 16 ms, all dividing 20 s) and records the error numbers of the summary;
 2. brackets the largest stable step between the largest stable and the smallest
    unstable grid step and **bisects** it with the monolithic sampled loop
    :func:`fmu_src.closed_loop.simulate_sampled` (same sample-and-hold exchange, same
@@ -88,7 +88,7 @@ class StepStudySettings:
     fmu_dir: Path = Path("build/fmus")
     config: Path | None = None
     rhos: tuple[float, ...] = (0.04, 0.08, 0.12)
-    steps: tuple[float, ...] = (5e-4, 7.5e-4, 1e-3, 1.5e-3, 2e-3, 3e-3, 4e-3, 6e-3, 8e-3, 1.2e-2, 1.6e-2)
+    steps: tuple[float, ...] = (5e-4, 8e-4, 1e-3, 1.25e-3, 2e-3, 2.5e-3, 4e-3, 5e-3, 8e-3, 1e-2, 1.6e-2)
     stop_time: float = 20.0
     settle_time: float = 5.0
     error_limit: float = 0.5

@@ -7,7 +7,7 @@ stated rule on the measured numbers (so that the text changes when the numbers d
    reproduced when the ISE at the stop time increases strictly with rho for both joints.
 2. "follow the desired trajectory without using any linguistic information" (phi and
    theta start at zero): reproduced when ``max |e|`` after the settle time stays below
-   5 % of the reference amplitude for every rho of the figures.
+   5 % of the reference amplitude for every rho of the figures, partly when for some.
 3. "the effect of both the fuzzy approximation error and external disturbance on the
    tracking error has been attenuated": reproduced when ``max |e|`` after the settle
    time increases strictly with rho for both joints (smaller rho, smaller residual error).
@@ -139,17 +139,20 @@ def claims(summaries: Sequence) -> list[str]:
     tail = [[s.joints[j].ise - s.ise_at_settle[j] for s in main] for j in (0, 1)]
     monotone = [_strictly_increasing(values) for values in ise]
     verdict = "Reproduced" if all(monotone) else ("Partly reproduced" if any(monotone) else "Not reproduced")
+    transient = [100 * (1 - t / i) if i > 0 else float("nan")
+                 for j in (0, 1) for t, i in zip(tail[j], ise[j])]
     sentences.append(
         f"**{verdict}** (Fig. 6, the error integrals decrease with rho): for rho = {rho_text} the ISE "
         f"at the stop time is {' / '.join(_fmt(v) for v in ise[0])} rad^2 s for joint 1 and "
-        f"{' / '.join(_fmt(v) for v in ise[1])} for joint 2, but it is dominated by the initial error, "
-        f"since the part accumulated after the settle time is only "
-        f"{' / '.join(_fmt(v) for v in tail[0])} and {' / '.join(_fmt(v) for v in tail[1])}.")
+        f"{' / '.join(_fmt(v) for v in ise[1])} for joint 2; the initial transient (before the settle "
+        f"time) makes {min(transient):.3g}-{max(transient):.3g} % of these values, and the part accumulated "
+        f"after it is {' / '.join(_fmt(v) for v in tail[0])} and {' / '.join(_fmt(v) for v in tail[1])}.")
 
     # 2: tracking without linguistic information
     late = [[s.joints[j].max_abs_error_after_settle for s in main] for j in (0, 1)]
-    fractions = [max(values) / amplitude for values, amplitude in zip(late, amplitudes)]
-    ok = all(f < TRACKING_FRACTION for f in fractions)
+    per_rho = [max(late[j][k] / amplitudes[j] for j in (0, 1)) for k in range(len(main))]
+    tracked = [f < TRACKING_FRACTION for f in per_rho]
+    verdict = "Reproduced" if all(tracked) else ("Partly reproduced" if any(tracked) else "Not reproduced")
     ablation_note = ""
     baseline = _baseline(summaries)
     off = next((s for s in summaries if s.run.case.name.startswith("adaptation_off")), None)
@@ -160,10 +163,10 @@ def claims(summaries: Sequence) -> list[str]:
                          f"{100 * change:.2g} %, so the tracking is owed to the robust term (25) and the "
                          f"reference-model terms of (15)-(17) with G_hat = g0 I, not to learned rules")
     sentences.append(
-        f"**{'Reproduced' if ok else 'Not reproduced'}** (tracking without linguistic information, phi "
-        f"and theta starting at zero): the largest |e| after the settle time is "
-        f"{100 * fractions[0]:.2g} % (joint 1) and {100 * fractions[1]:.2g} % (joint 2) of the reference "
-        f"amplitude over rho = {rho_text} (rule: below {100 * TRACKING_FRACTION:g} %){ablation_note}.")
+        f"**{verdict}** (tracking without linguistic information, phi and theta starting at zero): the "
+        f"largest |e| after the settle time, as a fraction of the reference amplitude (worse joint), is "
+        + ", ".join(f"{100 * f:.2g} % at rho = {s.parameters['rho']:g}" for f, s in zip(per_rho, main))
+        + f" (rule: below {100 * TRACKING_FRACTION:g} %){ablation_note}.")
 
     # 3: attenuation of the disturbance and the approximation error
     monotone = [_strictly_increasing(values) for values in late]

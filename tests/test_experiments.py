@@ -1,0 +1,242 @@
+"""Tests of ``rnfc-cosim paper`` and ``rnfc-cosim step-study`` (cosim.experiments).
+
+The command tests run the real commands through the master on short horizons (1 s);
+the numbers in the summaries are recomputed here from the saved traces, independently
+of :mod:`cosim.experiments.metrics`.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import cli
+from cosim.experiments.metrics import basis_conditioning, joint_metrics, sample_times
+from cosim.experiments.paper import PaperSettings, paper_cases, read_trace, validate_paper_settings
+from cosim.experiments.step_study import StepStudySettings, validate_step_study_settings
+from cosim.experiments.summary import CONDITIONING_COLUMNS, SUMMARY_COLUMNS
+
+STEP = 5e-4
+STOP = 1.0
+SETTLE = 0.5
+
+
+def _exit_status(argv: list[str]) -> int:
+    """cli.main's status; argparse's own errors (SystemExit) count as their code."""
+    try:
+        return cli.main(argv)
+    except SystemExit as exc:
+        return int(exc.code)
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    payload = path.read_bytes()
+    assert payload[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    assert payload[12:16] == b"IHDR"
+    width, height = struct.unpack(">II", payload[16:24])
+    return width, height
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[dict]]:
+    with open(path, newline="") as stream:
+        reader = csv.DictReader(stream)
+        return list(reader.fieldnames), list(reader)
+
+
+# ----------------------------------------------------------------------------- no FMUs
+
+def test_joint_metrics_on_synthetic_rows():
+    time = np.arange(6) * 0.5  # rows at 0, 0.5, ..., 2.5 s; controller step 0.5 s
+    data = np.zeros(6, dtype=[(n, float) for n in ("time", "controller.e1", "controller.u1", "controller.ise1")])
+    data["time"] = time
+    data["controller.e1"] = [9.0, 1.0, -2.0, 3.0, -4.0, 0.5]  # row 0 is the preview: never counted
+    data["controller.u1"] = [100.0, 1.0, -7.0, 2.0, 0.0, 0.0]
+    data["controller.ise1"] = [0.0, 0.5, 2.5, 7.0, 15.0, 15.125]
+    metrics = joint_metrics(data, joint=1, controller_step=0.5, settle_time=1.0)
+    # rows 1..5 hold the samples taken at 0, 0.5, 1.0, 1.5, 2.0 s
+    assert np.allclose(sample_times(data, controller_step=0.5), [0.0, 0.0, 0.5, 1.0, 1.5, 2.0])
+    assert metrics.max_abs_error_after_settle == 4.0  # samples at 1.0, 1.5, 2.0 s: 3, -4, 0.5
+    assert metrics.rms_error == pytest.approx(math.sqrt((1 + 4 + 9 + 16 + 0.25) / 5))
+    assert metrics.peak_abs_u == 7.0
+    assert metrics.ise == 15.125
+
+
+def test_rms_error_is_sqrt_of_ise_over_t_on_the_monolithic_loop():
+    from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
+
+    trace = simulate_sampled(ClosedLoopSetup(), SamplingScheme(step_size=STEP, stop_time=0.5))
+    columns = trace.columns()
+    data = np.empty(trace.time.size, dtype=[(n, float) for n in columns])
+    for name, values in columns.items():
+        data[name] = values
+    for joint in (1, 2):
+        metrics = joint_metrics(data, joint=joint, controller_step=STEP, settle_time=0.25)
+        # the controller integrates e^2 itself (left rectangle rule over the same samples)
+        assert metrics.rms_error == pytest.approx(math.sqrt(metrics.ise / 0.5), rel=1e-12)
+
+
+def test_narrower_membership_width_conditions_each_input_better():
+    from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
+
+    trace = simulate_sampled(ClosedLoopSetup(), SamplingScheme(step_size=STEP, stop_time=2.0, record_every=4))
+    wide = basis_conditioning(trace.state, mf_count=5, mf_span=0.4, mf_width=1.0)
+    narrow = basis_conditioning(trace.state, mf_count=5, mf_span=0.4, mf_width=0.2)
+    assert all(n < w / 100 for n, w in zip(narrow.input_conditions, wide.input_conditions))
+    assert narrow.numerical_rank > wide.numerical_rank
+    assert wide.n_rules == 625
+
+
+def test_settings_validation_names_the_option():
+    assert validate_paper_settings(PaperSettings()) == []
+    problems = validate_paper_settings(PaperSettings(step_size=3e-4, stop_time=1.0001, settle_time=2.0, jobs=0))
+    text = " ".join(problems)
+    assert "stop-time" in text and "settle-time" in text and "jobs" in text
+    assert validate_step_study_settings(StepStudySettings()) == []
+    assert any("steps" in p for p in validate_step_study_settings(StepStudySettings(steps=(7e-4,), stop_time=1.0)))
+
+
+def test_paper_cases_cover_rho_extra_and_ablation():
+    names = [case.name for case in paper_cases(PaperSettings())]
+    assert names[:4] == ["rho_0.04", "rho_0.08", "rho_0.12", "rho_0.15"]
+    assert {"adaptation_off_rho_0.04", "lambda_0_rho_0.04", "lambda_1_rho_0.04", "mf_width_0.2_rho_0.04",
+            "disturbance_off_rho_0.04"} <= set(names)
+    assert len(names) == len(set(names))
+
+
+@pytest.mark.parametrize("argv", [
+    ["paper", "--step-size", "0"],
+    ["paper", "--step-size", "abc"],
+    ["paper", "--stop-time", "1.00003"],
+    ["paper", "--stop-time", "1", "--settle-time", "5"],
+    ["paper", "--jobs", "0"],
+    ["paper", "--rho", "0.04", "--extra-rho", "0.04"],
+    ["paper", "--output-interval", "0.0007"],
+    ["step-study", "--steps", "0.7", "--stop-time", "1"],
+    ["step-study", "--rel-tol", "2"],
+    ["step-study", "--rho", "-1"],
+])
+def test_bad_options_exit_2_before_anything_runs(argv, tmp_path):
+    out = tmp_path / "out"
+    assert _exit_status([*argv, "--out", str(out), "--fmu-dir", str(tmp_path / "fmus")]) == 2
+    assert not (tmp_path / "fmus").exists()  # nothing was built, nothing was run
+    assert not (out / "manifest.json").exists()
+
+
+# ----------------------------------------------------------------------------- commands
+
+@pytest.fixture(scope="module")
+def paper_run(built_fmus, tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    status = _exit_status(["paper", "--out", str(out), "--fmu-dir", str(fmu_dir), "--stop-time", str(STOP),
+                           "--settle-time", str(SETTLE), "--rho", "0.04", "0.12", "--extra-rho",
+                           "--jobs", "2"])
+    return status, out
+
+
+@pytest.mark.fmu
+def test_paper_command_writes_every_file(paper_run):
+    status, out = paper_run
+    assert status == 0
+    for name in ("fig4_q1.png", "fig5_q2.png", "fig6_ise.png"):
+        width, height = _png_size(out / name)
+        assert width >= 900 and height >= 500  # 150 dpi, report size
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "completed" and manifest["partial"] is False
+    assert [case["completed"] for case in manifest["cases"]] == [True] * len(manifest["cases"])
+    columns, rows = _read_csv(out / "summary.csv")
+    assert tuple(columns) == SUMMARY_COLUMNS
+    cases = {row["case"] for row in rows}
+    assert {"rho_0.04", "rho_0.12", "adaptation_off_rho_0.04", "lambda_0_rho_0.04", "lambda_1_rho_0.04",
+            "mf_width_0.2_rho_0.04", "disturbance_off_rho_0.04"} == cases
+    assert len(rows) == 2 * len(cases)
+    columns, rows = _read_csv(out / "conditioning.csv")
+    assert tuple(columns) == CONDITIONING_COLUMNS and len(rows) == 2
+    text = (out / "summary.md").read_text()
+    claims = text.split("## Claims of section 6")[1].split("##")[0]
+    assert claims.count("\n- **") == 4  # one sentence per claim (rho = 0.15 not run: "Not tested")
+    assert "Not tested" in claims and "PARTIAL" not in text
+
+
+@pytest.mark.fmu
+def test_paper_summary_numbers_equal_those_recomputed_from_the_traces(paper_run):
+    _, out = paper_run
+    _, rows = _read_csv(out / "summary.csv")
+    assert rows
+    for row in rows:
+        data = read_trace(out / "traces" / f"{row['case']}.npz")
+        j = int(row["joint"])
+        assert data["time"][-1] == pytest.approx(STOP)
+        e = data[f"controller.e{j}"][1:]
+        sampled_at = data["time"][1:] - STEP
+        assert float(row["ise"]) == data[f"controller.ise{j}"][-1]
+        assert float(row["max_abs_error_after_settle"]) == np.abs(e[sampled_at >= SETTLE - 1e-12]).max()
+        assert float(row["peak_abs_u"]) == np.abs(data[f"controller.u{j}"][1:]).max()
+        assert float(row["rms_error"]) == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-12)
+        # and the controller's own integral agrees with the RMS of its samples
+        assert float(row["rms_error"]) == pytest.approx(math.sqrt(float(row["ise"]) / STOP), rel=1e-9)
+        at_settle = data[f"controller.ise{j}"][data["time"] <= SETTLE + 1e-12][-1]
+        assert float(row["ise_after_settle"]) == pytest.approx(float(row["ise"]) - at_settle, abs=1e-15)
+
+
+@pytest.mark.fmu
+def test_paper_figure_cases_match_the_monolithic_loop(paper_run):
+    """The traces come from the master, and agree with the independent in-process loop."""
+    from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
+    from fmu_src.rnfc import RNFCParameters
+
+    _, out = paper_run
+    data = read_trace(out / "traces" / "rho_0.12.npz")
+    trace = simulate_sampled(ClosedLoopSetup(controller=RNFCParameters(rho=0.12)),
+                             SamplingScheme(step_size=STEP, stop_time=STOP))
+    assert np.allclose(data["plant.q1"], trace.state[:, 0], rtol=1e-9, atol=1e-12)
+    assert np.allclose(data["controller.ise2"], trace.ise[:, 1], rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.fmu
+def test_paper_failed_case_is_reported_and_marked_partial(built_fmus, tmp_path):
+    # h = 2 ms exceeds the stability limit of rho = 0.04 (~1 ms) but not that of rho = 0.12
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    out = tmp_path / "partial"
+    status = _exit_status(["paper", "--out", str(out), "--fmu-dir", str(fmu_dir), "--step-size", "0.002",
+                           "--stop-time", "1", "--settle-time", "0.5", "--rho", "0.04", "0.12", "--extra-rho",
+                           "--no-ablation", "--jobs", "1"])
+    assert status == 1
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "partial" and manifest["partial"] is True
+    assert {case["name"]: case["completed"] for case in manifest["cases"]} == {"rho_0.04": False,
+                                                                               "rho_0.12": True}
+    _, rows = _read_csv(out / "summary.csv")
+    assert {row["case"]: row["completed"] for row in rows} == {"rho_0.04": "False", "rho_0.12": "True"}
+    assert "PARTIAL RUN: rho_0.04 stopped" in (out / "summary.md").read_text()
+    _png_size(out / "fig4_q1.png")
+
+
+@pytest.mark.fmu
+def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    out = tmp_path / "steps"
+    status = _exit_status(["step-study", "--out", str(out), "--fmu-dir", str(fmu_dir), "--rho", "0.12",
+                           "--steps", "4", "20", "--stop-time", "1", "--settle-time", "0.5", "--jobs", "2"])
+    assert status == 0
+    _png_size(out / "step_study.png")
+    assert "## Largest stable communication step" in (out / "step_study.md").read_text()
+    columns, limits = _read_csv(out / "limits.csv")
+    assert columns[:3] == ["rho", "largest_stable_ms", "smallest_unstable_ms"]
+    (limit,) = limits
+    stable, unstable = float(limit["largest_stable_ms"]), float(limit["smallest_unstable_ms"])
+    assert 4.0 <= stable < unstable <= 20.0
+    assert (unstable - stable) / stable <= 0.02 or round(1000 / stable) - round(1000 / unstable) == 1
+    assert 6.0 < stable < 12.0  # NOTES.md sec. 3: about 9 ms at rho = 0.12
+    assert limit["confirmed_by_master"] == "True"
+    assert float(limit["ise_agreement_master_vs_monolithic"]) < 1e-9
+    _, points = _read_csv(out / "step_study.csv")
+    paths = {(p["path"], p["role"]) for p in points}
+    assert ("master", "grid") in paths and ("master", "confirmation") in paths
+    assert ("monolithic sampled loop", "bisection") in paths
+    assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)
