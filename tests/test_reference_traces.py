@@ -156,16 +156,20 @@ def case_fmus(built_fmus, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cosim_runs(case_fmus, tmp_path_factory):
-    """Every case re-simulated through the master, two at a time in child processes.
+def cosim_runs(case_fmus, tmp_path_factory, request):
+    """The selected cases re-simulated through the master, two at a time in child processes.
 
     Returns ``{name: Future of (Trace, wall time)}``; the runs start when the first
-    test asks and go on in the background while earlier results are checked.
+    test asks and go on in the background while earlier results are checked.  Only
+    cases whose test was selected run (``-m "not slow"`` skips the closed loops).
     """
+    selected = {item.callspec.params["name"] for item in request.session.items
+                if getattr(item, "originalname", None) == "test_fmus_reproduce_the_reference"}
     work = tmp_path_factory.mktemp("runs")
     pool = ThreadPoolExecutor(max_workers=2)
     # the long closed loops first, so that they overlap the short cases
-    order = sorted(CASE_NAMES, key=lambda n: case_definition(n).kind != "closed-loop")
+    order = sorted((n for n in CASE_NAMES if n in selected),
+                   key=lambda n: case_definition(n).kind != "closed-loop")
     futures = {}
     for name in order:
         settings = read_case(REFERENCE_DIR, name).provenance.settings
