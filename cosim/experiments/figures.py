@@ -115,7 +115,7 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
     path : Path
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.6), layout="constrained")
     rhos = sorted({row.rho for row in rows} | set(limits))
     for k, rho in enumerate(rhos):
         colour = _COLOURS[k % len(_COLOURS)]
@@ -126,21 +126,28 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
             ax.plot([row.step_size * 1e3 for row in master],
                     [row.joints[j - 1].max_abs_error_after_settle for row in master],
                     marker="o", color=colour, label=f"rho = {rho:g} (master)")
+            ax.plot([], [], color="grey", linestyle=":", label="largest stable h" if k == 0 else None)
             if monolithic:
                 ax.plot([row.step_size * 1e3 for row in monolithic],
                         [row.joints[j - 1].max_abs_error_after_settle for row in monolithic],
                         marker="s", markerfacecolor="none", linestyle="none", color=colour,
-                        label=f"rho = {rho:g} (bisection, monolithic)")
+                        label="bisection (monolithic loop)" if k == 0 else None)
             limit = limits.get(rho)
             if limit is not None and limit.largest_stable is not None:
                 ax.axvline(limit.largest_stable * 1e3, color=colour, linestyle=":", linewidth=1.2)
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
     for j, ax in zip((1, 2), axes):
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_major_locator(FixedLocator([0.25, 0.5, 1, 2, 4, 8, 16, 32]))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("communication step h (ms)")
         ax.set_ylabel(f"max $|e_{j}|$ after the settle time (rad)")
-        ax.set_title(f"joint {j} (dotted: largest stable h)", fontsize=10)
+        ax.set_title(f"joint {j}", fontsize=10)
         ax.grid(True, which="both", alpha=0.4)
-        ax.legend(fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8)
     fig.suptitle("Tracking error against the communication step (unstable steps not drawn)", fontsize=11)
     return _save(fig, path)

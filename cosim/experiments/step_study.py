@@ -483,13 +483,13 @@ def _write_md(path: Path, points, limits, *, settings, coupling, order, wall_tim
         stable = sorted((p for p in points if p.rho == rho and p.stable), key=lambda p: p.step_size)
         if len(stable) >= 2:
             first, last = stable[0], stable[-1]
-            growth = [b.max_abs_error_after_settle / a.max_abs_error_after_settle
+            growth = [100 * (b.max_abs_error_after_settle / a.max_abs_error_after_settle - 1)
                       for a, b in zip(first.joints, last.joints)]
+            ise_growth = [100 * (b.ise / a.ise - 1) for a, b in zip(first.joints, last.joints)]
             lines.append(f"- rho = {rho:g}: from h = {first.step_size * 1e3:.4g} ms ({first.path}) to the largest "
                          f"stable h = {last.step_size * 1e3:.4g} ms ({last.path}) max |e| after the settle time "
-                         f"changes by a factor {growth[0]:.3g} (joint 1) and {growth[1]:.3g} (joint 2), the ISE "
-                         f"by {last.joints[0].ise / first.joints[0].ise:.3g} and "
-                         f"{last.joints[1].ise / first.joints[1].ise:.3g}; peak |u| goes from "
+                         f"changes by {growth[0]:+.3g} % (joint 1) and {growth[1]:+.3g} % (joint 2), the ISE "
+                         f"by {ise_growth[0]:+.3g} % and {ise_growth[1]:+.3g} %; peak |u| goes from "
                          f"{max(j.peak_abs_u for j in first.joints):.4g} to {max(j.peak_abs_u for j in last.joints):.4g} N.")
         elif stable:
             lines.append(f"- rho = {rho:g}: only h = {stable[0].step_size * 1e3:.4g} ms is stable.")
