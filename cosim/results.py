@@ -76,6 +76,12 @@ class SimulationResult:
         return self.data[name]
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # the only portable way to read the umask is to set it
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, payload: bytes) -> None:
     """Write `payload` to `path` through a temporary file and a rename."""
     path = Path(path)
@@ -85,6 +91,8 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
         with os.fdopen(handle, "wb") as stream:
             stream.write(payload)
             stream.flush()
+            # mkstemp creates the file 0600; give the result the mode a plain open() would
+            os.fchmod(stream.fileno(), 0o666 & ~_umask())
             os.fsync(stream.fileno())
         os.replace(tmp_name, path)
     except BaseException:

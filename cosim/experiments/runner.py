@@ -24,7 +24,6 @@ _log = logging.getLogger(__name__)
 
 #: where the paper's system description is looked for, in order (package data first)
 _CONFIG_CANDIDATES = (
-    Path(__file__).resolve().parents[1] / "data" / "paper.toml",
     Path(__file__).resolve().parents[2] / "experiments" / "paper.toml",
 )
 
