@@ -1,7 +1,9 @@
 """The FMUs from the outside: build (hashing, skipping, names), fmpy validate, a second importer."""
 from __future__ import annotations
 
+
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -72,11 +74,19 @@ def test_build_command(tmp_path, monkeypatch, built_fmus):
     assert (tmp_path / "build" / "fmus" / "RNFCController.fmu").is_file()
 
 
+def _import_ecospy():
+    """ecospy needs Debian's libtbb12; CI installs it and must not skip this test."""
+    if os.environ.get("CI"):
+        import ecospy
+        return ecospy
+    return pytest.importorskip("ecospy", reason="ecospy (and Debian's libtbb12) not available")
+
+
 def test_second_importer_ecospy_runs_the_closed_loop(built_fmus):
-    """ecospy (Vico/ecos, not fmpy) runs plant + controller; compare with fmu_src stepped alike."""
-    ecospy = pytest.importorskip("ecospy")
-    from fmu_src.pendulum import PendulumModel, PendulumStepper
-    from fmu_src.rnfc import RNFCController, RNFCParameters
+    """ecospy (Vico/ecos, not fmpy) runs plant + controller exactly as our Jacobi scheme says."""
+    ecospy = _import_ecospy()
+    from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
+    from fmu_src.rnfc import RNFCParameters
 
     structure = ecospy.EcosSimulationStructure()
     structure.add_model("plant", str(built_fmus["PendulumPlant"]))
@@ -86,24 +96,24 @@ def test_second_importer_ecospy_runs_the_closed_loop(built_fmus):
     for name in ("u1", "u2"):
         structure.make_real_connection(f"controller::{name}", f"plant::{name}")
     structure.add_parameter_set("design", {"controller::rho": 0.12})
-    h, steps = 1e-3, 100
+    h, steps = 1e-3, 200
     simulation = ecospy.EcosSimulation(structure=structure, step_size=h)
     simulation.init(parameter_set="design")
-    simulation.step(steps)
-    got = np.array([simulation.get_real(f"plant::{n}") for n in ("q1", "dq1", "q2", "dq2")])
-    ise = simulation.get_real("controller::ise1")
+    states, commands, ise = [], [], []
+    for _ in range(steps):
+        simulation.step(1)
+        states.append([simulation.get_real(f"plant::{n}") for n in ("q1", "dq1", "q2", "dq2")])
+        commands.append([simulation.get_real(f"controller::u{i}") for i in (1, 2)])
+        ise.append([simulation.get_real(f"controller::ise{i}") for i in (1, 2)])
     simulation.terminate()
     simulation.free()
 
-    # Jacobi with both FMUs stepping every h: the controller samples the plant state at t
-    plant = PendulumStepper(PendulumModel(), (0.2, 0.0, 0.2, 0.0))
-    controller = RNFCController(RNFCParameters(rho=0.12))
-    x = plant.x
-    for k in range(steps):
-        u = controller.step(k * h, h, x).u
-        x = plant.step(u, h, t=k * h)
-    # ecos's exchange order is not exactly this Jacobi scheme (measured: 1.5e-4 rad apart
-    # after 0.1 s); open loop the pendulum would be 0.1 rad further out, so this still
-    # shows that ecos ran both FMUs with the connections and the parameter set
-    np.testing.assert_allclose(got, x, atol=1e-3)
-    assert ise == pytest.approx(controller.ise[0], rel=0.05)
+    # ecos exchanges like our Jacobi scheme: both FMUs step from the values of the last
+    # communication point; the monolithic fmu_src loop with that scheme is independent of it
+    trace = simulate_sampled(ClosedLoopSetup(controller=RNFCParameters(rho=0.12)),
+                             SamplingScheme(step_size=h, stop_time=steps * h, coupling="jacobi"))
+    assert trace.completed, trace.message
+    np.testing.assert_allclose(np.array(states), trace.state[1:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.array(commands), trace.control[1:], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(ise), trace.ise[1:], rtol=0, atol=1e-15)
+    assert np.ptp(trace.state[:, 0]) > 1e-3  # the loop moved: the comparison is not vacuous
