@@ -1,7 +1,6 @@
 """The FMUs from the outside: build (hashing, skipping, names), fmpy validate, a second importer."""
 from __future__ import annotations
 
-
 import json
 import os
 import zipfile
