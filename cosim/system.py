@@ -805,7 +805,7 @@ def _expect(value: Any, kind: type | tuple[type, ...], *, what: str, source: str
 def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
                      source: str | None = None,
                      fmu_paths: Mapping[str, str | os.PathLike] | None = None) -> SystemDescription:
-    """Build a SystemDescription from parsed TOML data (see docs/readme-master.md).
+    """Build a SystemDescription from parsed TOML data (the format is in the README, "The TOML format").
 
     Parameters
     ----------
