@@ -6,7 +6,7 @@ the stability limit) over 2 s, and compared with
 :func:`fmu_src.closed_loop.simulate_continuous` (controller inside the ODE, DOP853 at
 rtol 1e-10).  Zero-order hold of the command, the sampled controller and the explicit
 Euler update of the adaptive parameters are all first order, so the error should halve
-with h: observed order near 1.  bench/results-convergence.md has the numbers.
+with h: observed order near 1.  BENCHMARKS.md ("Convergence") has the numbers.
 """
 from __future__ import annotations
 
