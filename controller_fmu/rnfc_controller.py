@@ -131,21 +131,12 @@ class RNFCController(ProjectSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        converters = {"Real": float, "Integer": int, "Boolean": bool}
-        for name, value in _parameter_defaults().items():
-            setattr(self, "_v_" + name, value)
-        for spec in PARAMETERS:
-            self._declare_attribute(spec, converters[spec.kind])
-        for spec in INPUTS:
-            setattr(self, "_v_" + spec.name, 0.0)
-            self._declare_attribute(spec, float)
-        for index, spec in enumerate(OUTPUTS):
-            self._declare(spec, getter=self._output_getter(index), setter=None)
+        self._declare_variables(parameters=PARAMETERS, defaults=_parameter_defaults(), inputs=INPUTS,
+                                outputs=OUTPUTS)
 
         # constructed lazily: the build instantiates this class only to read start values
         self._controller: RNFCModel | None = None
         self._controller_key = None
-        self._outputs: list[float] | None = None  # after the first step; None: preview
         self._preview_key = None
         self._preview: list[float] = []
         self._time = 0.0
@@ -195,26 +186,16 @@ class RNFCController(ProjectSlave):
     def _materialized_outputs(self) -> list[float]:
         """The outputs with the lazily computed diagnostics filled in (for the FMU state)."""
         if None in self._outputs:
-            self._fill_diagnostics(self._outputs)
+            self._fill_derived_outputs(self._outputs)
         return list(self._outputs)
 
     # ------------------------------------------------------------------ outputs
-    def _output_getter(self, index: int):
-        def getter():
-            outputs = self._outputs if self._outputs is not None else self._preview_outputs()
-            value = outputs[index]
-            if value is None:
-                self._fill_diagnostics(outputs)
-                value = outputs[index]
-            return value
-        return getter
+    def _fill_derived_outputs(self, outputs: list) -> None:
+        """The adaptation diagnostics of the last step, computed when first read.
 
-    def _fill_diagnostics(self, outputs: list) -> None:
-        """Compute the adaptation diagnostics of a step when they are first read.
-
-        The norms of phi, theta and w cost about a third of a controller step, and a
-        master reads them only at output points; the parameters do not change between
-        the step and the read, so the values are the same as if computed in the step.
+        The norms of phi, theta and w cost about a third of a controller step; the
+        parameters do not change between the step and the read, so the values are the
+        same as if computed in the step.
         """
         diagnostics = self._controller.diagnostics()
         outputs[-len(_DIAGNOSTICS):] = [diagnostics[name] for name in _DIAGNOSTICS]

@@ -68,6 +68,7 @@ UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
 }
 
 _CAUSALITY = {name: Fmi2Causality[name] for name in ("parameter", "input", "output")}
+_CONVERTERS = {"Real": float, "Integer": int, "Boolean": bool}
 _VARIABILITY = {name: Fmi2Variability[name] for name in ("fixed", "tunable", "continuous", "discrete")}
 
 
@@ -275,6 +276,40 @@ class ProjectSlave(Fmi2Slave):
         if spec.kind == "Real":
             self._real_getters[variable.value_reference] = variable.getter
             self._real_setters[variable.value_reference] = variable.setter
+
+    def _declare_variables(self, *, parameters, defaults: dict, inputs, outputs) -> None:
+        """Declare parameters (with their defaults), inputs (starting at 0) and outputs.
+
+        Parameters and inputs are stored as ``_v_<name>`` attributes. Output ``i`` reads
+        ``self._outputs[i]`` after the first step and ``self._preview_outputs()[i]`` before
+        it; an entry left None is derived when first read (`_fill_derived_outputs`).
+        """
+        for spec in parameters:
+            setattr(self, "_v_" + spec.name, defaults[spec.name])
+            self._declare_attribute(spec, _CONVERTERS[spec.kind])
+        for spec in inputs:
+            setattr(self, "_v_" + spec.name, 0.0)
+            self._declare_attribute(spec, float)
+        self._outputs: list | None = None
+        for index, spec in enumerate(outputs):
+            self._declare(spec, getter=self._output_getter(index), setter=None)
+
+    def _output_getter(self, index: int) -> Callable:
+        def getter():
+            outputs = self._outputs if self._outputs is not None else self._preview_outputs()
+            if outputs[index] is None:
+                self._fill_derived_outputs(outputs)
+            return outputs[index]
+        return getter
+
+    def _preview_outputs(self) -> list:
+        """Outputs before the first step (valid in initialization mode); subclasses define it."""
+        raise NotImplementedError
+
+    def _fill_derived_outputs(self, outputs: list) -> None:
+        """Fill the None entries of `outputs`: outputs that a master reads only at output
+        points (an energy, parameter norms) are computed then, not in every doStep."""
+        raise NotImplementedError
 
     def _declare_attribute(self, spec: VariableSpec, convert: Callable) -> None:
         """Declare a parameter or input stored as the attribute of the same FMI name."""

@@ -102,34 +102,18 @@ class PendulumPlant(ProjectSlave):
             "divergence_limit": DEFAULT_DIVERGENCE_LIMIT,
         }
         defaults.update({f"{name}_0": value for name, value in zip(STATE_NAMES, DEFAULT_INITIAL_STATE)})
-        converters = {"Real": float, "Integer": int, "Boolean": bool}
-        for spec in PARAMETERS:
-            setattr(self, "_v_" + spec.name, defaults[spec.name])
-            self._declare_attribute(spec, converters[spec.kind])
-        for spec in INPUTS:
-            setattr(self, "_v_" + spec.name, 0.0)
-            self._declare_attribute(spec, float)
-        for index, spec in enumerate(OUTPUTS):
-            self._declare(spec, getter=self._output_getter(index), setter=None)
+        self._declare_variables(parameters=PARAMETERS, defaults=defaults, inputs=INPUTS, outputs=OUTPUTS)
 
         self._model: PendulumModel | None = None
         self._stepper: PendulumStepper | None = None
-        self._outputs: list[float] | None = None  # set from the stepper; None: preview
         self._preview_key = None
         self._preview: list[float] = []
         self._time = 0.0
 
     # ------------------------------------------------------------------ outputs
-    def _output_getter(self, index: int):
-        def getter():
-            outputs = self._outputs if self._outputs is not None else self._preview_outputs()
-            value = outputs[index]
-            if value is None:
-                # energy is computed when first read after a step: masters read it only at
-                # output points, and it costs as much as a quarter of the RK4 step
-                value = outputs[index] = float(self._model.energy(self._stepper.x))
-            return value
-        return getter
+    def _fill_derived_outputs(self, outputs: list) -> None:
+        # the energy costs as much as a quarter of an RK4 step
+        outputs[-1] = float(self._model.energy(self._stepper.x))
 
     def _initial_state(self) -> list[float]:
         return [getattr(self, f"_v_{name}_0") for name in STATE_NAMES]
@@ -160,7 +144,7 @@ class PendulumPlant(ProjectSlave):
 
     def _publish(self) -> None:
         x = self._stepper.x
-        self._outputs = [float(value) for value in x] + [None]  # energy: see _output_getter
+        self._outputs = [float(value) for value in x] + [None]  # energy: _fill_derived_outputs
 
     # ------------------------------------------------------------------ initialisation
     def _initialize(self) -> None:
