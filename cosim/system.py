@@ -24,7 +24,7 @@ import zipfile
 from xml.etree import ElementTree
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 from .errors import ConfigError
 

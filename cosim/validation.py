@@ -38,7 +38,7 @@ from typing import Mapping, Sequence, Union
 import numpy as np
 
 from .crosscheck import Trace, read_csv
-from .errors import ConfigError, UsageError
+from .errors import ConfigError
 
 __all__ = [
     "ToleranceMethod",

@@ -836,7 +836,6 @@ class RNFCController:
         ndarray, shape (m,)
         """
         out = self.control(t, x, reference=reference)
-        m = self.m
         rhs = out.ddyd - out.f_hat + self._lambda_map @ out.error - out.robust_term
         return decoupled_indirect_control(out.g_hat, rhs, max_condition=max_condition)
 

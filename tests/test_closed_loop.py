@@ -1,7 +1,6 @@
 """The monolithic closed loop: the paper's set-up and the sampling scheme."""
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest

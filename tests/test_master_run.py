@@ -7,13 +7,11 @@ for Jacobi, Gauss-Seidel and a multi-rate set-up.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

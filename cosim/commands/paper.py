@@ -10,72 +10,45 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
 from ..errors import SimulationError
+from ._options import add_location_arguments, location_words, positive_float, worker_count
 
 HELP = "reproduce the paper's experiment (Fig. 4-6, summary, ablation) through the master"
 
 _log = logging.getLogger(__name__)
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {text}")
-    return value
-
-
-def _jobs(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     from ..experiments.paper import PaperSettings
 
     defaults = PaperSettings()
-    parser.add_argument("--out", type=Path, default=defaults.out_dir, metavar="DIR",
-                        help=f"output folder (default: {defaults.out_dir})")
-    parser.add_argument("--fmu-dir", type=Path, default=defaults.fmu_dir, metavar="DIR",
-                        help=f"where the FMUs are (re)built when missing or stale (default: {defaults.fmu_dir})")
-    parser.add_argument("--config", type=Path, default=None, metavar="TOML",
-                        help="system description (default: the project's experiments/paper.toml)")
-    parser.add_argument("--step-size", type=_positive_float, default=defaults.step_size, metavar="S",
+    add_location_arguments(parser, defaults)
+    parser.add_argument("--step-size", type=positive_float, default=defaults.step_size, metavar="S",
                         help=f"communication step h in s (default: {defaults.step_size:g})")
-    parser.add_argument("--stop-time", type=_positive_float, default=defaults.stop_time, metavar="S",
+    parser.add_argument("--stop-time", type=positive_float, default=defaults.stop_time, metavar="S",
                         help=f"end time in s (default: {defaults.stop_time:g})")
-    parser.add_argument("--rho", type=_positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
+    parser.add_argument("--rho", type=positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
                         help="attenuation levels of the figures (default: 0.04 0.08 0.12)")
-    parser.add_argument("--extra-rho", type=_positive_float, nargs="*", default=list(defaults.extra_rhos),
+    parser.add_argument("--extra-rho", type=positive_float, nargs="*", default=list(defaults.extra_rhos),
                         metavar="RHO", help="further levels, in the summary only (default: 0.15; "
                                             "give the option without values for none)")
     parser.add_argument("--no-ablation", action="store_true", help="skip the ablation cases")
-    parser.add_argument("--ablation-rho", type=_positive_float, default=defaults.ablation_rho, metavar="RHO",
+    parser.add_argument("--ablation-rho", type=positive_float, default=defaults.ablation_rho, metavar="RHO",
                         help=f"rho of the ablation cases (default: {defaults.ablation_rho:g})")
-    parser.add_argument("--better-width", type=_positive_float, default=defaults.better_width, metavar="W",
+    parser.add_argument("--better-width", type=positive_float, default=defaults.better_width, metavar="W",
                         help=f"mf_width of the better-conditioned ablation case (default: {defaults.better_width:g})")
     parser.add_argument("--settle-time", type=float, default=defaults.settle_time, metavar="S",
                         help=f"max |e| is taken from this time on, in s (default: {defaults.settle_time:g})")
-    parser.add_argument("--output-interval", type=_positive_float, default=None, metavar="S",
+    parser.add_argument("--output-interval", type=positive_float, default=None, metavar="S",
                         help="recording interval in s, a multiple of h (default: every step)")
-    parser.add_argument("--jobs", type=_jobs, default=defaults.jobs, metavar="N",
+    parser.add_argument("--jobs", type=worker_count, default=defaults.jobs, metavar="N",
                         help=f"worker processes (default: {defaults.jobs})")
 
 
 def _command(settings) -> list[str]:
     """The command line that reproduces `settings` (recorded in the outputs)."""
-    words = ["rnfc-cosim", "paper", "--out", str(settings.out_dir), "--fmu-dir", str(settings.fmu_dir)]
-    if settings.config is not None:
-        words += ["--config", str(settings.config)]
+    words = location_words("paper", settings)
     words += ["--step-size", f"{settings.step_size:g}", "--stop-time", f"{settings.stop_time:g}",
               "--rho", *(f"{rho:g}" for rho in settings.rhos),
               "--extra-rho", *(f"{rho:g}" for rho in settings.extra_rhos)]

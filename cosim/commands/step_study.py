@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
 from ..errors import SimulationError
-from .paper import _jobs, _positive_float
+from ._options import add_location_arguments, location_words, positive_float, worker_count
 
 HELP = "sweep the communication step per rho: largest stable step and error growth (plot and tables)"
 
@@ -19,43 +18,36 @@ _log = logging.getLogger(__name__)
 
 
 def _milliseconds(text: str) -> float:
-    return _positive_float(text) * 1e-3
+    return positive_float(text) * 1e-3
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from ..experiments.step_study import StepStudySettings
 
     defaults = StepStudySettings()
-    parser.add_argument("--out", type=Path, default=defaults.out_dir, metavar="DIR",
-                        help=f"output folder (default: {defaults.out_dir})")
-    parser.add_argument("--fmu-dir", type=Path, default=defaults.fmu_dir, metavar="DIR",
-                        help=f"where the FMUs are (re)built when missing or stale (default: {defaults.fmu_dir})")
-    parser.add_argument("--config", type=Path, default=None, metavar="TOML",
-                        help="system description (default: the project's experiments/paper.toml)")
-    parser.add_argument("--rho", type=_positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
+    add_location_arguments(parser, defaults)
+    parser.add_argument("--rho", type=positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
                         help="attenuation levels (default: 0.04 0.08 0.12)")
     parser.add_argument("--steps", type=_milliseconds, nargs="+", default=list(defaults.steps), metavar="MS",
                         help="grid of communication steps in ms, run through the master "
                              "(default: " + " ".join(f"{s * 1e3:g}" for s in defaults.steps) + ")")
-    parser.add_argument("--stop-time", type=_positive_float, default=defaults.stop_time, metavar="S",
+    parser.add_argument("--stop-time", type=positive_float, default=defaults.stop_time, metavar="S",
                         help=f"end time of every run in s (default: {defaults.stop_time:g})")
     parser.add_argument("--settle-time", type=float, default=defaults.settle_time, metavar="S",
                         help=f"max |e| is taken from this time on, in s (default: {defaults.settle_time:g})")
-    parser.add_argument("--error-limit", type=_positive_float, default=defaults.error_limit, metavar="RAD",
+    parser.add_argument("--error-limit", type=positive_float, default=defaults.error_limit, metavar="RAD",
                         help=f"a completed run with max |e| after the settle time above this is unstable "
                              f"(default: {defaults.error_limit:g})")
     parser.add_argument("--no-bisect", action="store_true",
                         help="grid only: no bisection (monolithic loop) and no confirmation runs")
-    parser.add_argument("--rel-tol", type=_positive_float, default=defaults.rel_tol, metavar="FRACTION",
+    parser.add_argument("--rel-tol", type=positive_float, default=defaults.rel_tol, metavar="FRACTION",
                         help=f"bisect until the bracket is this narrow, relative (default: {defaults.rel_tol:g})")
-    parser.add_argument("--jobs", type=_jobs, default=defaults.jobs, metavar="N",
+    parser.add_argument("--jobs", type=worker_count, default=defaults.jobs, metavar="N",
                         help=f"worker processes for the master runs (default: {defaults.jobs})")
 
 
 def _command(settings) -> list[str]:
-    words = ["rnfc-cosim", "step-study", "--out", str(settings.out_dir), "--fmu-dir", str(settings.fmu_dir)]
-    if settings.config is not None:
-        words += ["--config", str(settings.config)]
+    words = location_words("step-study", settings)
     words += ["--rho", *(f"{rho:g}" for rho in settings.rhos),
               "--steps", *(f"{step * 1e3:g}" for step in settings.steps),
               "--stop-time", f"{settings.stop_time:g}", "--settle-time", f"{settings.settle_time:g}",
