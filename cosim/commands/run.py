@@ -64,7 +64,9 @@ def main(args: argparse.Namespace) -> int:
         _log.info("completed %d steps in %.3f s; wrote %s", result.steps, result.wall_time, out)
         return 0
     print(f"rnfc-cosim run: simulation failed: {result.error}", file=sys.stderr)
-    print(f"rnfc-cosim run: partial results ({len(result.data)} samples, up to t = "
-          f"{result.data['time'][-1] if len(result.data) else float('nan'):.9g} s) in {out}",
-          file=sys.stderr)
+    if len(result.data):
+        extent = f"{len(result.data)} samples, up to t = {result.data['time'][-1]:.9g} s"
+    else:
+        extent = "no samples: the run failed before the first one"
+    print(f"rnfc-cosim run: partial results ({extent}) in {out}", file=sys.stderr)
     return 1
