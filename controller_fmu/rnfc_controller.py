@@ -47,6 +47,7 @@ REFERENCE_INPUTS = tuple(
                                ("dd", "second derivative", "rad/s2"))
 )
 INPUTS = STATE_INPUTS + REFERENCE_INPUTS
+_INPUT_NAMES = tuple(spec.name for spec in INPUTS)
 
 OUTPUTS = (
     VariableSpec("u1", "Real", "output", "control force u1 (17), held over the step that computed it", "N"),
@@ -231,16 +232,19 @@ class RNFCController(ProjectSlave):
     # ------------------------------------------------------------------ stepping
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
-        used = STATE_INPUTS + (REFERENCE_INPUTS if self._v_external_reference else ())
-        problem = self._check_finite_inputs(
-            ((spec.name, getattr(self, "_v_" + spec.name)) for spec in used), current_time
-        )
+        x = self._state_input()
+        if self._v_external_reference:
+            problem = self._check_finite_inputs(
+                _INPUT_NAMES, x + [getattr(self, "_v_" + spec.name) for spec in REFERENCE_INPUTS],
+                current_time)
+        else:
+            problem = self._check_finite_inputs(_INPUT_NAMES, x, current_time)
         if problem is not None:
             self.log(problem, Fmi2Status.discard)
             return False
         controller = self._controller
         try:
-            out = controller.step(current_time, step_size, self._state_input(),
+            out = controller.step(current_time, step_size, x,
                                   reference=self._external_reference())
         except (ValueError, FloatingPointError, ZeroDivisionError) as exc:
             # refused sample (bad h, non-finite control): the controller kept its state

@@ -353,9 +353,11 @@ class ProjectSlave(Fmi2Slave):
     def _time_for_log(self) -> float:
         return self._start_time
 
-    def _check_finite_inputs(self, names_values, time: float) -> str | None:
-        """Message naming the first non-finite input, or None."""
-        for name, value in names_values:
+    def _check_finite_inputs(self, names, values, time: float) -> str | None:
+        """Message naming the first non-finite input among `values` (named by `names`), or None."""
+        if all(map(math.isfinite, values)):  # the per-step path: no Python-level loop
+            return None
+        for name, value in zip(names, values):
             if not math.isfinite(value):
                 return f"input {name} = {value!r} is not finite at t = {time:.17g} s; step discarded"
         return None
@@ -418,11 +420,12 @@ class ProjectSlave(Fmi2Slave):
     @_fmi_boundary("fmi2SetReal")
     def set_real(self, vrs, values):
         setters = self._real_setters
-        if all(vr in setters for vr in vrs):
+        try:
             for vr, value in zip(vrs, values):
                 setters[vr](value)
-            return None
-        return super().set_real(vrs, values)  # raises pythonfmu's TypeError for a non-Real
+        except KeyError:
+            return super().set_real(vrs, values)  # raises pythonfmu's TypeError for a non-Real
+        return None
 
     @_fmi_boundary("fmi2SetInteger")
     def set_integer(self, vrs, values):

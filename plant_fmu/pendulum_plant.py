@@ -51,6 +51,7 @@ INPUTS = (
     VariableSpec("u1", "Real", "input", "force on the carriage in X direction, held over the step", "N"),
     VariableSpec("u2", "Real", "input", "force on the carriage in Y direction, held over the step", "N"),
 )
+_INPUT_NAMES = tuple(spec.name for spec in INPUTS)
 OUTPUTS = tuple(
     VariableSpec(name, "Real", "output", f"{_STATE_TEXT[name]} (state at the end of the last step)", _STATE_UNITS[name])
     for name in STATE_NAMES
@@ -183,7 +184,7 @@ class PendulumPlant(ProjectSlave):
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
         u1, u2 = self._v_u1, self._v_u2
-        problem = self._check_finite_inputs((("u1", u1), ("u2", u2)), current_time)
+        problem = self._check_finite_inputs(_INPUT_NAMES, (u1, u2), current_time)
         if problem is not None:
             self.log(problem, Fmi2Status.discard)
             return False
