@@ -24,7 +24,9 @@ from __future__ import annotations
 import atexit
 import logging
 import shutil
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -283,7 +285,7 @@ class Execution:
 
     def _propagate_initial_values(self) -> None:
         previous = None
-        for sweep in range(self.system.init_max_iterations + 1):
+        for sweep in range(self.system.init_max_iterations):
             for rt in self._order:
                 for source in rt.sources:
                     source.publish()
@@ -341,12 +343,15 @@ class Execution:
         every, count = self.system.output_every, self.step_count
         k = self.step_index
         try:
-            while k < count:
-                algorithm_step(k, start + k * h)
-                k += 1
-                self.step_index = k
-                if k % every == 0 or k == count:
-                    self._record(k)
+            with _DeferredInterrupt() as interrupt:
+                while k < count:
+                    if interrupt.requested:
+                        raise KeyboardInterrupt
+                    algorithm_step(k, start + k * h)
+                    k += 1
+                    self.step_index = k
+                    if k % every == 0 or k == count:
+                        self._record(k)
         except SimulationError:
             self.failed = True
             raise
@@ -367,6 +372,39 @@ class Execution:
                     slave.close()
                 except Exception as exc:  # freeing must go on for the other instances
                     _log.warning("instance '%s': freeing failed: %s", name, exc)
+
+
+class _DeferredInterrupt:
+    """While active, Ctrl-C (SIGINT) sets `requested` instead of raising at once.
+
+    FMUs made with pythonfmu run in this interpreter: a KeyboardInterrupt raised while
+    one of them executes would surface inside the FMU and come back as fmi2Fatal, so the
+    run would be reported as an FMU failure and that FMU could be neither terminated nor
+    safely freed.  :meth:`Execution.run` checks the flag between base steps and raises
+    KeyboardInterrupt from the master's own code instead.  A second Ctrl-C raises at once.
+    Only Python's default handler in the main thread is replaced; a handler the caller
+    installed (a notebook's, say) is left alone.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "_DeferredInterrupt":
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        _log.warning("interrupt: stopping after this step (press Ctrl-C again to stop at once)")
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 _EXTRACTED: dict[tuple[str, str | None], str] = {}

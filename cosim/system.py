@@ -655,8 +655,9 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
                                     + ", ".join(ALGORITHMS) + _did_you_mean(str(system.algorithm), ALGORITHMS),
                                     source=src, key="experiment.algorithm"))
     if (isinstance(system.init_max_iterations, bool) or not isinstance(system.init_max_iterations, int)
-            or system.init_max_iterations < 1):
-        problems.append(ConfigError(f"init_max_iterations must be a positive integer, got "
+            or system.init_max_iterations < 2):
+        problems.append(ConfigError(f"init_max_iterations must be an integer >= 2 (convergence shows as a "
+                                    f"sweep that changes nothing after another one), got "
                                     f"{system.init_max_iterations!r}", source=src,
                                     key="experiment.init_max_iterations"))
     if system.tolerance is not None and (not number(system.tolerance) or system.tolerance <= 0):

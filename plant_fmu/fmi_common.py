@@ -97,7 +97,9 @@ def _fmi_boundary(function: str):
         def wrapper(self, *args):
             try:
                 return method(self, *args)
-            except Exception as exc:
+            except BaseException as exc:
+                # BaseException too: a KeyboardInterrupt raised inside the FMU's code (the
+                # host's Ctrl-C) reaches the C wrapper like any other exception
                 if not isinstance(exc, FMUCallFailed):
                     self._log_exception(function, exc, Fmi2Status.error)
                 for referenced in (type(self), self, self.log_queue):

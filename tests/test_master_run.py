@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -277,7 +278,37 @@ def test_ctrl_c_on_the_command_line(fmus, tmp_path):
     assert process.returncode == 1, err
     run = json.loads((out / "run.json").read_text())
     assert run["partial"] is True and run["completed"] is False and run["steps"] > 0
+    # the interrupt is the master's, taken between steps: not an FMU failure
+    assert run["interrupted"] is True, run["error"]
+    assert "interrupted" in err and "fatal" not in err, err
     assert len(read_csv(out / "result.csv")) >= 1
+
+
+_INTERRUPT_THEN_RUN_AGAIN = """
+import gc, json, os, signal, sys, threading
+import cosim
+system = cosim.load_system(sys.argv[1], fmu_paths={"plant": sys.argv[2], "controller": sys.argv[3]})
+threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+first = cosim.simulate(system)              # 20 s of the paper's loop: interrupted after 1 s
+gc.collect()
+second = cosim.simulate(system.replace(stop_time=0.05))
+gc.collect()
+print(json.dumps({"first_interrupted": first.interrupted, "first_completed": first.completed,
+                  "first_error": str(first.error), "second_completed": second.completed}))
+"""
+
+
+def test_ctrl_c_in_a_script_leaves_our_fmus_usable(built_fmus, tmp_path):
+    """Interrupt the paper's loop from a script, collect garbage, run again: no crash, no fatal."""
+    config = Path(__file__).resolve().parents[1] / "experiments" / "paper.toml"
+    child = subprocess.run([sys.executable, "-c", _INTERRUPT_THEN_RUN_AGAIN, str(config),
+                            str(built_fmus["PendulumPlant"]), str(built_fmus["RNFCController"])],
+                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert child.returncode == 0, child.stderr
+    report = json.loads(child.stdout.strip().splitlines()[-1])
+    assert report["first_interrupted"] is True and report["first_completed"] is False, report
+    assert "fatal" not in report["first_error"], report
+    assert report["second_completed"] is True, report
 
 
 def test_export_ssp_round_trip(fmus, tmp_path, capsys):
