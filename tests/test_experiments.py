@@ -55,14 +55,15 @@ def test_joint_metrics_on_synthetic_rows():
     data = np.zeros(6, dtype=[(n, float) for n in ("time", "controller.e1", "controller.u1", "controller.ise1")])
     data["time"] = time
     data["controller.e1"] = [9.0, 1.0, -2.0, 3.0, -4.0, 0.5]  # row 0 is the preview: never counted
-    data["controller.u1"] = [100.0, 1.0, -7.0, 2.0, 0.0, 0.0]
+    # row 0 previews the first command; with a decimated record no later row holds it
+    data["controller.u1"] = [50.0, 1.0, -7.0, 2.0, 0.0, 0.0]
     data["controller.ise1"] = [0.0, 0.5, 2.5, 7.0, 15.0, 15.125]
     metrics = joint_metrics(data, joint=1, controller_step=0.5, settle_time=1.0)
     # rows 1..5 hold the samples taken at 0, 0.5, 1.0, 1.5, 2.0 s
     assert np.allclose(sample_times(data, controller_step=0.5), [0.0, 0.0, 0.5, 1.0, 1.5, 2.0])
     assert metrics.max_abs_error_after_settle == 4.0  # samples at 1.0, 1.5, 2.0 s: 3, -4, 0.5
     assert metrics.rms_error == pytest.approx(math.sqrt((1 + 4 + 9 + 16 + 0.25) / 5))
-    assert metrics.peak_abs_u == 7.0
+    assert metrics.peak_abs_u == 50.0
     assert metrics.ise == 15.125
 
 
@@ -176,7 +177,7 @@ def test_paper_summary_numbers_equal_those_recomputed_from_the_traces(paper_run)
         sampled_at = data["time"][1:] - STEP
         assert float(row["ise"]) == data[f"controller.ise{j}"][-1]
         assert float(row["max_abs_error_after_settle"]) == np.abs(e[sampled_at >= SETTLE - 1e-12]).max()
-        assert float(row["peak_abs_u"]) == np.abs(data[f"controller.u{j}"][1:]).max()
+        assert float(row["peak_abs_u"]) == np.abs(data[f"controller.u{j}"]).max()
         assert float(row["rms_error"]) == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-12)
         # and the controller's own integral agrees with the RMS of its samples
         assert float(row["rms_error"]) == pytest.approx(math.sqrt(float(row["ise"]) / STOP), rel=1e-9)

@@ -97,7 +97,8 @@ def joint_metrics(data: np.ndarray, *, joint: int, controller_step: float,
         ise=ise,
         max_abs_error_after_settle=float(np.max(np.abs(late))) if late.size else float("nan"),
         rms_error=float(np.sqrt(np.mean(error_samples ** 2))) if error_samples.size else float("nan"),
-        peak_abs_u=float(np.max(np.abs(command[samples]))) if command.size else float("nan"),
+        # every row: row 0 holds the first command, which a decimated record has nowhere else
+        peak_abs_u=float(np.max(np.abs(command))) if command.size else float("nan"),
     )
 
 

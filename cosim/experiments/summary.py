@@ -134,7 +134,7 @@ def claims(summaries: Sequence) -> list[str]:
     rho_text = ", ".join(f"{s.parameters['rho']:g}" for s in main)
     amplitudes = [max(_amplitude(s.run, j) for s in main) for j in (1, 2)]
 
-    # 1: ISE falls with rho (Fig. 6)
+    # 1: the ISE is smaller for smaller rho (Fig. 6)
     ise = [[s.joints[j].ise for s in main] for j in (0, 1)]
     tail = [[s.joints[j].ise - s.ise_at_settle[j] for s in main] for j in (0, 1)]
     monotone = [_strictly_increasing(values) for values in ise]
@@ -142,7 +142,7 @@ def claims(summaries: Sequence) -> list[str]:
     transient = [100 * (1 - t / i) if i > 0 else float("nan")
                  for j in (0, 1) for t, i in zip(tail[j], ise[j])]
     sentences.append(
-        f"**{verdict}** (Fig. 6, the error integrals decrease with rho): for rho = {rho_text} the ISE "
+        f"**{verdict}** (Fig. 6, the error integrals decrease as rho decreases): for rho = {rho_text} the ISE "
         f"at the stop time is {' / '.join(_fmt(v) for v in ise[0])} rad^2 s for joint 1 and "
         f"{' / '.join(_fmt(v) for v in ise[1])} for joint 2; the initial transient (before the settle "
         f"time) makes {min(transient):.3g}-{max(transient):.3g} % of these values, and the part accumulated "
