@@ -16,7 +16,7 @@ from typing import Sequence
 from .errors import SimulationError
 from .execution import Execution
 from .observers import Observer, ProgressBar, TimeSeriesRecorder
-from .results import SimulationResult, manifest, write_csv, write_manifest
+from .results import MANIFEST_FORMAT, SimulationResult, manifest, write_csv, write_manifest
 from .system import SystemDescription
 
 __all__ = ["simulate", "run_to_directory"]
@@ -81,7 +81,9 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
     """:func:`simulate`, then write ``result.csv`` and ``run.json`` into `out_dir` atomically.
 
     The files are written also when the run failed or was interrupted; ``run.json``
-    then says ``"completed": false, "partial": true`` and gives the error.
+    then says ``"completed": false, "partial": true`` and gives the error.  While the
+    run goes on, ``run.json`` says ``"status": "running"`` and there is no ``result.csv``,
+    so a process that dies mid-run never leaves an earlier run's files looking current.
 
     Parameters
     ----------
@@ -89,6 +91,13 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
         The command line, recorded in run.json.
     """
     out = Path(out_dir)
+    # a process killed during the run (SIGKILL, out of memory) must not leave the files of
+    # an earlier run looking like this one's: say "running" first, and drop the old result
+    write_manifest(out / "run.json", {"format": MANIFEST_FORMAT, "status": "running",
+                                      "completed": False, "partial": True,
+                                      "command": None if command is None else list(command),
+                                      "files": {}})
+    (out / "result.csv").unlink(missing_ok=True)
     result = simulate(system, observers=observers, progress=progress)
     write_csv(out / "result.csv", result.data)
     write_manifest(out / "run.json", manifest(result, command=command,

@@ -150,6 +150,8 @@ def manifest(result: SimulationResult, *, command: Sequence[str] | None = None,
     error = result.error
     return {
         "format": MANIFEST_FORMAT,
+        "status": ("completed" if result.completed
+                   else "interrupted" if result.interrupted else "failed"),
         "completed": result.completed,
         "partial": not result.completed,
         "interrupted": result.interrupted,

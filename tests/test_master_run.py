@@ -335,3 +335,29 @@ def test_export_ssp_round_trip(fmus, tmp_path, capsys):
 
     with zipfile.ZipFile(package) as archive:
         assert archive.read("resources/Gain.fmu") == fmus["gain"].read_bytes()
+
+
+class FilesDuringTheRun(Observer):
+    """Looks at the output folder while the run steps."""
+
+    def __init__(self, out):
+        self.out = out
+        self.seen = None
+
+    def sampled(self, step, time, values):
+        if step > 0 and self.seen is None:
+            self.seen = (json.loads((self.out / "run.json").read_text()),
+                         (self.out / "result.csv").exists())
+
+
+def test_run_to_directory_never_leaves_an_old_result_looking_current(fmus, tmp_path):
+    out = tmp_path / "out"
+    cosim.run_to_directory(loop_system(fmus), out)
+    assert json.loads((out / "run.json").read_text())["status"] == "completed"
+    watcher = FilesDuringTheRun(out)
+    cosim.run_to_directory(loop_system(fmus), out, observers=(watcher,))
+    during, result_exists = watcher.seen
+    assert during["status"] == "running" and during["completed"] is False
+    assert not result_exists  # the earlier run's result.csv is gone while this one runs
+    after = json.loads((out / "run.json").read_text())
+    assert after["status"] == "completed" and (out / "result.csv").exists()

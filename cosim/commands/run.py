@@ -22,7 +22,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="recording interval (s), a multiple of h")
     parser.add_argument("--algorithm", choices=("jacobi", "gauss-seidel"), help="coupling algorithm")
     parser.add_argument("--out", metavar="DIR", default=None,
-                        help="output directory (default: results/<config name>)")
+                        help="output directory (default: results/run-<config name>)")
 
 
 def parse_assignments(assignments: list[str]) -> dict[str, str]:
@@ -48,9 +48,6 @@ def apply_overrides(system, args):
         value = getattr(args, option)
         if value is not None:
             changes[field] = value
-    if "step_size" in changes and "output_interval" not in changes and system.output_interval is not None:
-        # keep the file's output interval when it is still a multiple of the new h
-        pass
     return system.replace(**changes) if changes else system
 
 
@@ -58,7 +55,7 @@ def main(args: argparse.Namespace) -> int:
     from .. import load_system, run_to_directory
 
     system = apply_overrides(load_system(args.config), args)
-    out = Path(args.out) if args.out else Path("results") / Path(args.config).stem
+    out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
     result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
     if result.completed:
         _log.info("completed %d steps in %.3f s; wrote %s", result.steps, result.wall_time, out)
