@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .pendulum import PendulumModel, PendulumParameters, PendulumStepper, StepperSettings
+from .pendulum import (DEFAULT_DIVERGENCE_LIMIT, PendulumModel, PendulumParameters, PendulumStepper,
+                       StepperSettings)
 from .reference import ReferenceTrajectory
 from .rnfc import RNFCController, RNFCParameters
 
@@ -231,7 +232,7 @@ def _outputs(out, ise) -> _ControllerOutputs:
 
 
 def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: SamplingScheme = SamplingScheme(),
-                     *, divergence_limit: float = 10.0) -> ClosedLoopTrace:
+                     *, divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT) -> ClosedLoopTrace:
     """Run the closed loop with the sample-and-hold exchange of a co-simulation.
 
     Parameters
@@ -241,7 +242,8 @@ def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: Samplin
     scheme : SamplingScheme
         Communication step, coupling, step multiples and recording.
     divergence_limit : float
-        Stop (``completed=False``) when ``|q1|`` or ``|q2|`` exceeds this (rad).
+        Stop (``completed=False``) when a step ends with ``|q1|`` or ``|q2|`` beyond this
+        (rad), without recording it: the plant FMU discards such a step (same default).
 
     Returns
     -------
@@ -296,11 +298,11 @@ def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: Samplin
                     buffered_x = plant_outputs
         except (FloatingPointError, ValueError) as exc:
             return recorder.trace(False, f"t = {t:.9g} s: {exc}")
+        if abs(plant_outputs[0]) > divergence_limit or abs(plant_outputs[2]) > divergence_limit:
+            return recorder.trace(False, f"t = {t:.9g} s: the step to t = {t0 + (k + 1) * h:.9g} s "
+                                         f"ends beyond divergence_limit = {divergence_limit} rad")
         if (k + 1) % scheme.record_every == 0:
             recorder.record(t0 + (k + 1) * h, plant_outputs, model.energy(plant_outputs), ctrl_outputs)
-        if abs(plant_outputs[0]) > divergence_limit or abs(plant_outputs[2]) > divergence_limit:
-            return recorder.trace(False, f"t = {t0 + (k + 1) * h:.9g} s: |q| exceeded "
-                                         f"divergence_limit = {divergence_limit} rad")
     return recorder.trace()
 
 

@@ -33,6 +33,13 @@ __all__ = [
 ]
 
 STATE_NAMES = ("q1", "dq1", "q2", "dq2")
+
+#: |q1| or |q2| (rad) beyond which a run counts as diverged: the plant FMU discards a step
+#: that would end there, and the monolithic closed loop stops at the same point
+DEFAULT_DIVERGENCE_LIMIT = math.pi / 2.0
+
+#: most RK4 substeps one `PendulumStepper.step` takes (about 7 s of work at 7 us each)
+MAX_RK4_SUBSTEPS = 1_000_000
 """Names of the state components, in state-vector order."""
 
 _STEPPER_METHODS = ("rk4", "adaptive")
@@ -611,7 +618,8 @@ class PendulumStepper:
         Raises
         ------
         ValueError
-            If h <= 0 or h, t or u is not finite (naming it), or u has the wrong shape.
+            If h <= 0 or h, t or u is not finite (naming it), u has the wrong shape, or
+            an RK4 step would need more than `MAX_RK4_SUBSTEPS` substeps.
         RuntimeError
             If the stepper has failed before.
         FloatingPointError
@@ -627,6 +635,10 @@ class PendulumStepper:
         _check_finite("h", h)
         if not h > 0.0:
             raise ValueError(f"h must be > 0, got {h!r}")
+        if self.settings.method == "rk4" and h > MAX_RK4_SUBSTEPS * self.settings.max_substep:
+            # a host that asks for a huge step would otherwise hang in the substep loop
+            raise ValueError(f"h = {h!r} s needs more than {MAX_RK4_SUBSTEPS} RK4 substeps of "
+                             f"max_substep = {self.settings.max_substep!r} s; take shorter steps")
         t_start = self.t if t is None else float(t)
         _check_finite("t", t_start)
         u1, u2 = _check_input(u)

@@ -44,6 +44,8 @@ _STATE_FORMAT = "rnfc-controller-state/1"
 # Relative tolerance below which an eigenvalue of 2 R^-1 - rho^-2 I counts as zero.
 _CONDITION_33_TOLERANCE = 1e-10
 _RICCATI_RESIDUAL_LIMIT = 1e-9
+#: the largest rule grid a controller accepts (31^4 = 923,521 is allowed; 32^4 is not)
+MAX_RULES = 1_000_000
 
 _INT_FIELDS = ("mf_count",)
 _BOOL_FIELDS = ("adaptation",)
@@ -184,6 +186,10 @@ def validate_rnfc_parameters(params: RNFCParameters, *, m: int = 2) -> list[str]
                         f"alpha1 > 0 and alpha2 > 0, got alpha1={p.alpha1!r}, alpha2={p.alpha2!r}")
     if p.mf_count < 2:
         problems.append(f"mf_count: must be >= 2, got {p.mf_count!r}")
+    elif p.mf_count ** (2 * m) > MAX_RULES:
+        problems.append(f"mf_count: mf_count^(2m) = {p.mf_count ** (2 * m)} rules exceeds the limit of "
+                        f"{MAX_RULES} (each rule holds 2m + m^2 doubles, updated every step); "
+                        f"got mf_count = {p.mf_count!r} with m = {m}")
     if not p.g_min > 0.0:
         problems.append(f"g_min: must be > 0, got {p.g_min!r}")
     if not p.g_max > p.g_min:

@@ -17,6 +17,7 @@ import math
 from pythonfmu.enums import Fmi2Status
 
 from fmu_src.pendulum import (
+    DEFAULT_DIVERGENCE_LIMIT,
     STATE_NAMES,
     PendulumModel,
     PendulumParameters,
@@ -37,7 +38,6 @@ _DEFAULT_SETTINGS = StepperSettings()
 #: paper, section 6: q1(0) = q2(0) = 0.2 rad, zero velocities
 DEFAULT_INITIAL_STATE = (0.2, 0.0, 0.2, 0.0)
 #: |q1| or |q2| beyond this [rad] discards the step: the pendulum has fallen over
-DEFAULT_DIVERGENCE_LIMIT = math.pi / 2.0
 
 _STATE_UNITS = {"q1": "rad", "dq1": "rad/s", "q2": "rad", "dq2": "rad/s"}
 _STATE_TEXT = {
@@ -245,5 +245,6 @@ class PendulumPlant(ProjectSlave):
             return
         if rebuild:
             self._initialize()
+            self._time = state["time"]  # _initialize() starts the clock at the start time
         self._stepper.set_state(state["stepper"])
         self._publish()

@@ -432,3 +432,14 @@ def test_set_state_rejects_bad_states(model, change, match):
 
 def test_state_names_follow_the_state_order():
     assert STATE_NAMES == ("q1", "dq1", "q2", "dq2")
+
+
+def test_a_step_needing_too_many_substeps_is_refused_not_run():
+    from fmu_src.pendulum import MAX_RK4_SUBSTEPS
+
+    stepper = PendulumStepper(PendulumModel(), np.array([0.1, 0.0, 0.1, 0.0]),
+                              settings=StepperSettings(max_substep=1e-3))
+    with pytest.raises(ValueError, match="more than 1000000 RK4 substeps"):
+        stepper.step((0.0, 0.0), 1e-3 * MAX_RK4_SUBSTEPS * 1.5)
+    assert stepper.status == "running" and stepper.t == 0.0  # nothing happened
+    stepper.step((0.0, 0.0), 1e-3)

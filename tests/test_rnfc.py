@@ -338,3 +338,11 @@ def test_assigning_w_outside_the_projection_box_is_refused():
     w[1, 1, 3] = 0.05
     with pytest.raises(ValueError, match="w: w_ii must lie in"):
         controller.w = w
+
+
+def test_a_rule_grid_beyond_the_limit_is_refused():
+    from fmu_src.rnfc import MAX_RULES
+
+    assert 31 ** 4 <= MAX_RULES < 32 ** 4
+    with pytest.raises(ValueError, match=r"mf_count: mf_count\^\(2m\) = 1048576 rules exceeds"):
+        RNFCParameters(mf_count=32)

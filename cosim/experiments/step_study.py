@@ -48,9 +48,6 @@ _log = logging.getLogger(__name__)
 #: NOTES.md section 3: approximate largest stable step (s) per rho
 EXPECTED_LIMITS = {0.04: 1e-3, 0.08: 4e-3, 0.12: 9e-3}
 
-#: the plant FMU's default divergence limit (rad), used by the monolithic loop as well
-DIVERGENCE_LIMIT = math.pi / 2
-
 MASTER = "master"
 MONOLITHIC = "monolithic sampled loop"
 
@@ -273,7 +270,7 @@ def _monolithic_point(setup, *, rho: float, n_steps: int, settings: StepStudySet
     step = settings.stop_time / n_steps
     scheme = SamplingScheme(step_size=step, stop_time=settings.stop_time, coupling=coupling, order=order)
     started = time.perf_counter()
-    trace = simulate_sampled(setup, scheme, divergence_limit=DIVERGENCE_LIMIT)
+    trace = simulate_sampled(setup, scheme)  # the plant FMU's divergence limit by default
     wall = time.perf_counter() - started
     columns = trace.columns()
     data = np.empty(trace.time.size, dtype=[(name, np.float64) for name in columns])
