@@ -58,8 +58,10 @@ OUTPUTS = (
     VariableSpec("e2", "Real", "output", "tracking error qd2 - q2 at the sample time", "rad"),
     VariableSpec("ise1", "Real", "output", "running integral of e1^2 dt (left rectangle rule)", "rad2.s"),
     VariableSpec("ise2", "Real", "output", "running integral of e2^2 dt", "rad2.s"),
-    VariableSpec("ur1", "Real", "output", "robust term u_r1 = -(R^-1 B^T P e)_1 of (25)", "N"),
-    VariableSpec("ur2", "Real", "output", "robust term u_r2 of (25)", "N"),
+    VariableSpec("ur1", "Real", "output",
+                 "robust term u_r1 = -(R^-1 B^T P e)_1 of (25), an acceleration (G_hat^-1 u_r is the force)",
+                 "rad/s2"),
+    VariableSpec("ur2", "Real", "output", "robust term u_r2 of (25)", "rad/s2"),
     VariableSpec("phi_norm", "Real", "output", "Frobenius norm of phi (direct consequents)", "N"),
     VariableSpec("theta_norm", "Real", "output", "Frobenius norm of theta (f_hat consequents)", "rad/s2"),
     VariableSpec("w_norm", "Real", "output", "Frobenius norm of w (G_hat consequents)", "rad/(N.s2)"),
@@ -84,8 +86,8 @@ DESIGN_PARAMETERS = (
     VariableSpec("r_weight", "Real", "parameter",
                  "R = r_weight I in (25), (29); 0 means 2 rho^2 (the paper); condition (33): r_weight <= 2 rho^2",
                  "1"),
-    VariableSpec("alpha1", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "rad/s"),
-    VariableSpec("alpha2", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "rad/s2"),
+    VariableSpec("alpha1", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "1/s"),
+    VariableSpec("alpha2", "Real", "parameter", "reference model h(s) = s^2 + alpha1 s + alpha2 (> 0)", "1/s2"),
     VariableSpec("mf_count", "Integer", "parameter", "Gaussian sets per input (>= 2); mf_count^4 rules"),
     VariableSpec("mf_span", "Real", "parameter", "set centres evenly spaced in [-mf_span, mf_span] (> 0)", "1"),
     VariableSpec("mf_width", "Real", "parameter", "standard deviation of every Gaussian set (> 0)", "1"),
@@ -153,14 +155,18 @@ class RNFCController(ProjectSlave):
             fields = {
                 _FIELD.get(spec.name, spec.name): getattr(self, "_v_" + spec.name) for spec in DESIGN_PARAMETERS
             }
-            reference = ReferenceTrajectory(tuple(
-                Sinusoid(**{part: getattr(self, f"_v_qd{i}_{part}")
-                            for part in ("amplitude", "frequency", "phase", "offset")})
-                for i in (1, 2)
-            ))
+            reference = ReferenceTrajectory(tuple(self._sinusoid(i) for i in (1, 2)))
             self._controller = RNFCModel(RNFCParameters(**fields), reference=reference)
             self._controller_key = key
         return self._controller
+
+    def _sinusoid(self, i: int) -> Sinusoid:
+        values = {part: getattr(self, f"_v_qd{i}_{part}") for part in ("amplitude", "frequency", "phase", "offset")}
+        try:
+            return Sinusoid(**values)
+        except ValueError as exc:
+            # fmu_src names the field ("amplitude ..."); the FMI name says which target
+            raise ValueError(f"qd{i}_{exc}") from None
 
     def _state_input(self) -> list[float]:
         return [self._v_q1, self._v_dq1, self._v_q2, self._v_dq2]

@@ -63,6 +63,8 @@ UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
     "rad/s": {"rad": 1, "s": -1},
     "rad/s2": {"rad": 1, "s": -2},
     "rad2.s": {"rad": 2, "s": 1},
+    "1/s": {"s": -1},
+    "1/s2": {"s": -2},
     # the unit of G = H^-1 N: (rad/s2) per N
     "rad/(N.s2)": {"rad": 1, "kg": -1, "m": -1},
 }

@@ -375,6 +375,8 @@ def test_controller_nan_external_reference_discards_step(extracted):
     ("RNFCController", {"mf_count": 1}, "mf_count: must be >= 2"),
     ("RNFCController", {"lambda": 1.5}, "lambda: lambda of (17) must lie in [0, 1]"),
     ("RNFCController", {"w_offdiag_max": 0.2}, "w_offdiag_max"),
+    ("RNFCController", {"qd2_amplitude": float("inf")}, "qd2_amplitude must be a finite number"),
+    ("RNFCController", {"mf_count": 40}, "mf_count: mf_count^(2m) = 2560000 rules exceeds the limit"),
 ])
 def test_invalid_parameters_fail_exit_initialization(extracted, model, values, expected):
     instance = make(extracted, model)
