@@ -346,3 +346,42 @@ def test_a_rule_grid_beyond_the_limit_is_refused():
     assert 31 ** 4 <= MAX_RULES < 32 ** 4
     with pytest.raises(ValueError, match=r"mf_count: mf_count\^\(2m\) = 1048576 rules exceeds"):
         RNFCParameters(mf_count=32)
+
+
+class _OneLawFlipped(RNFCController):
+    """The controller with the sign of one adaptive law (26), (27) or (28) reversed."""
+
+    rows = {"theta (27)": slice(0, 2), "phi (26)": slice(2, 4), "w (28)": slice(4, 8)}
+
+    def __init__(self, params, *, law):
+        super().__init__(params)
+        self._flipped = self.rows[law]
+
+    def _rate_coefficients_of(self, out):
+        coefficients = super()._rate_coefficients_of(out)
+        coefficients[self._flipped] *= -1.0
+        return coefficients
+
+
+def _closed_loop_ise(controller, *, stop_time=10.0, h=1e-3):
+    from fmu_src.pendulum import PendulumModel, PendulumStepper
+
+    plant = PendulumStepper(PendulumModel(), np.array([0.2, 0.0, 0.2, 0.0]))
+    for k in range(int(round(stop_time / h))):
+        out = controller.step(k * h, h, plant.x)
+        plant.step(out.u, h, t=k * h)
+    return float(controller.ise.sum())
+
+
+@pytest.mark.slow
+def test_each_adaptive_law_has_the_sign_that_lowers_the_tracking_error():
+    """With the paper's gains the robust term hides the laws (NOTES.md sec. 2: a badly
+    conditioned basis); a narrow basis and large gains make each law's sign visible in
+    closed loop, independently of how the laws are written in the code."""
+    sharp = dict(rho=0.12, mf_width=0.15, alpha=200.0, beta=200.0, gamma=1.0)
+    adapted = _closed_loop_ise(RNFCController(RNFCParameters(**sharp)))
+    frozen = _closed_loop_ise(RNFCController(RNFCParameters(**sharp, adaptation=False)))
+    assert adapted < 0.97 * frozen, (adapted, frozen)
+    for law in _OneLawFlipped.rows:
+        flipped = _closed_loop_ise(_OneLawFlipped(RNFCParameters(**sharp), law=law))
+        assert adapted < 0.99 * flipped, (law, adapted, flipped)
