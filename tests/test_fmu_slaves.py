@@ -56,10 +56,11 @@ def _free_instances():
 class Instance:
     """One FMU instance driven through fmpy, with its log messages captured."""
 
-    def __init__(self, description, unzip_dir, name, *, logging_on=True):
+    def __init__(self, description, unzip_dir, name, *, logging_on=True, messages=None):
         self.description = description
         self.variables = {v.name: v for v in description.modelVariables}
-        self.messages: list[tuple[int, str]] = []
+        # a caller's list keeps the messages of an instantiate that fails
+        self.messages: list[tuple[int, str]] = [] if messages is None else messages
 
         def logger(component, instance, status, category, message):
             self.messages.append((status, message.decode(errors="replace")))
@@ -499,9 +500,13 @@ def test_foreign_bundle_with_same_name_is_refused(extracted, tmp_path):
     info = json.loads(info_path.read_text())
     info_path.write_text(json.dumps({**info, "source_hash": "0" * 64}))
     impostor = None
+    messages = []
     with pytest.raises(Exception, match="instantiate"):
-        impostor = Instance(description, str(copy), "impostor")
+        impostor = Instance(description, str(copy), "impostor", messages=messages)
     assert impostor is None
+    text = "\n".join(message for _, message in messages)
+    assert "refusing to run another FMU's code" in text, text
+    assert "0" * 64 in text and info["source_hash"] in text, text  # both versions are named
     first.free()
 
 
