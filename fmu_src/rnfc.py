@@ -765,7 +765,8 @@ class RNFCController:
         if not (math.isfinite(h) and h > 0.0):
             raise ValueError(f"h: step length must be finite and > 0, got {h!r}")
         x = np.asarray(x, dtype=float)
-        if not math.isfinite(float(np.add.reduce(x, axis=None))):
+        # the sum is the cheap test; an overflow of finite values is told apart element-wise
+        if not math.isfinite(float(np.add.reduce(x, axis=None))) and not np.isfinite(x).all():
             raise ValueError(f"x: must be finite, got {x.tolist()}")
         out = self.control(t, x, reference=reference)
         if not math.isfinite(float(np.add.reduce(out.u))):

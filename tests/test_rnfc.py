@@ -385,3 +385,12 @@ def test_each_adaptive_law_has_the_sign_that_lowers_the_tracking_error():
     for law in _OneLawFlipped.rows:
         flipped = _closed_loop_ise(_OneLawFlipped(RNFCParameters(**sharp), law=law))
         assert adapted < 0.99 * flipped, (law, adapted, flipped)
+
+
+def test_finite_inputs_whose_sum_overflows_are_not_called_non_finite():
+    controller = RNFCController()
+    with np.errstate(over="ignore", invalid="ignore"):
+        with pytest.raises(FloatingPointError, match="non-finite control"):
+            controller.step(0.0, 1e-3, np.array([1.7e308, 1.7e308, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="x: must be finite"):
+        controller.step(0.0, 1e-3, np.array([np.nan, 0.0, 0.0, 0.0]))
