@@ -86,6 +86,12 @@ def _python_files(folder: Path) -> list[Path]:
     )
 
 
+def _not_python_sources(directory: str, names: list[str]) -> list[str]:
+    """`shutil.copytree` ignore function: skip caches and every file that is not ``*.py``."""
+    return [name for name in names
+            if name == "__pycache__" or (not name.endswith(".py") and not Path(directory, name).is_dir())]
+
+
 def _sources(spec: FmuSpec) -> dict[str, Path]:
     """Logical name -> file of everything that determines the FMU's behaviour."""
     fmu_src = _package_dir("fmu_src")
@@ -213,7 +219,8 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
     with tempfile.TemporaryDirectory(prefix=f".{spec.prefix}-", dir=out_dir) as staging_name:
         staging = Path(staging_name)
         bundle = staging / package
-        shutil.copytree(_package_dir("fmu_src"), bundle, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        # exactly the files that the source hash covers (_python_files): nothing unhashed ships
+        shutil.copytree(_package_dir("fmu_src"), bundle, ignore=_not_python_sources)
         if (bundle / f"{_SHARED_MODULE}.py").exists():
             raise RuntimeError(f"fmu_src must not contain a module named {_SHARED_MODULE!r}")
         shutil.copy2(sources[f"plant_fmu/{_SHARED_MODULE}.py"], bundle / f"{_SHARED_MODULE}.py")

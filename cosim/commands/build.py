@@ -27,7 +27,7 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         paths = build_fmus(args.out, force=args.force)
-    except (OSError, RuntimeError) as exc:
+    except (OSError, RuntimeError, ValueError) as exc:  # ValueError: pythonfmu's builder
         logger.error("building the FMUs into %s failed: %s", args.out, exc)
         return 1
     for path in paths.values():
