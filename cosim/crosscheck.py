@@ -158,8 +158,8 @@ def validate_trace(trace: Trace) -> list[str]:
         if np.any(steps <= 0):
             first = int(np.flatnonzero(steps <= 0)[0])
             problems.append(
-                f"time must be strictly increasing: sample {first + 1} (t = {trace.time[first + 1]!r}) "
-                f"does not come after sample {first} (t = {trace.time[first]!r})")
+                f"time must be strictly increasing: sample {first + 1} (t = {float(trace.time[first + 1])!r}) "
+                f"does not come after sample {first} (t = {float(trace.time[first])!r})")
     seen = set()
     for name in (trace.time_name,) + trace.names:
         if not name:
@@ -553,9 +553,9 @@ def _covers(trace: Trace, options: ExperimentOptions) -> list[str]:
     slack = 1e-9 * span
     problems = []
     if abs(trace.time[0] - options.start_time) > slack:
-        problems.append(f"starts at t = {trace.time[0]!r}, not at StartTime {options.start_time!r}")
+        problems.append(f"starts at t = {float(trace.time[0])!r}, not at StartTime {options.start_time!r}")
     if abs(trace.time[-1] - options.stop_time) > slack:
-        problems.append(f"ends at t = {trace.time[-1]!r}, not at StopTime {options.stop_time!r}")
+        problems.append(f"ends at t = {float(trace.time[-1])!r}, not at StopTime {options.stop_time!r}")
     return problems
 
 
