@@ -289,9 +289,9 @@ class FMUSlave(Slave):
         component = self._component
 
         def do_step(current_time: float, step_size: float) -> None:
+            self.time = current_time  # a later get/set failure reports this step's time
             status = function(component, current_time, step_size, 1)
             if status > 1:
-                self.time = current_time
                 self._fail("fmi2DoStep", status)
 
         return do_step
