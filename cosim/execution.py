@@ -258,10 +258,13 @@ class Execution:
         system = self.system
         if not self._opened:
             self.open()
+        # the last communication point is t0 + K h, which can lie an ulp past stop_time when the
+        # span is a multiple of h only to rounding (3 x 0.1 > 0.3): an FMU that checks must accept it
+        stop_time = max(system.stop_time, self.time_at(self.step_count))
         try:
             for spec in system.instances:
                 self.slaves[spec.name].setup_experiment(
-                    start_time=system.start_time, stop_time=system.stop_time, tolerance=system.tolerance)
+                    start_time=system.start_time, stop_time=stop_time, tolerance=system.tolerance)
             for spec in system.instances:
                 self.slaves[spec.name].enter_initialization_mode()
             for spec in system.instances:
