@@ -469,3 +469,23 @@ def test_cli_says_when_it_interpolates(trace_files, capsys, tmp_path):
     write_csv(coarse, sine_trace(np.linspace(0.0, 10.0, 333), prefix="plant."))
     assert run_cli(coarse, trace_files["ref"], "--atol", "1e-3") == 0
     assert "interpolated linearly" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("offset_from, offset", [(6.0, 0.5), (2.0, 0.4), (9.5, 1.0)])
+def test_band_flags_the_same_samples_as_fmpy_validate_signal(offset_from, offset):
+    """The default band (width "range", 1000 points, 21 samples) is FMPy's cross-check band."""
+    import warnings
+
+    from fmpy.cross_check import validate_signal
+
+    t_ref = np.linspace(0.0, 10.0, 501)
+    y_ref = np.sin(t_ref) + 0.3 * np.cos(3.1 * t_ref)
+    t = np.linspace(0.0, 10.0, 777)
+    y = np.sin(t) + 0.3 * np.cos(3.1 * t) + np.where(t > offset_from, offset, 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # fmpy imports scipy.ndimage.filters
+        fmpy_outside = int(validate_signal(t, y, t_ref, y_ref, 0.0, 10.0)[3].sum())
+    report = compare_traces(Trace.from_columns(t, {"q1": y}), Trace.from_columns(t_ref, {"q1": y_ref}),
+                            method=BandMethod())
+    assert report.variables[0].n_outside == fmpy_outside
+    assert fmpy_outside > 0  # the comparison is not vacuous
