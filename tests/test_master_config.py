@@ -257,7 +257,8 @@ def test_missing_config_file(tmp_path, capsys):
 
 
 def test_command_line_step_size_is_validated(tmp_path, capsys):
-    expect_config_error(tmp_path, capsys, base_toml(), "experiment.output_interval", "not a multiple",
+    expect_config_error(tmp_path, capsys, base_toml(), "--output-interval", "not a multiple",
+                        "given on the command line",
                         extra_args=["--step-size", "0.01", "--output-interval", "0.025"])
 
 
@@ -275,3 +276,9 @@ def test_paper_config_parses_with_our_variable_names():
     pairs = {(c["from"], c["to"]) for c in data["connections"]}
     assert pairs == {(f"plant.{s}", f"controller.{s}") for s in ("q1", "dq1", "q2", "dq2")} | {
         ("controller.u1", "plant.u1"), ("controller.u2", "plant.u2")}
+
+
+def test_a_bad_step_size_on_the_command_line_is_blamed_on_the_option(tmp_path, capsys):
+    err = expect_config_error(tmp_path, capsys, base_toml(), "--step-size", "positive",
+                              "given on the command line", extra_args=["--step-size", "-1"])
+    assert "experiment.step_size" not in err

@@ -38,17 +38,30 @@ def parse_assignments(assignments: list[str]) -> dict[str, str]:
     return values
 
 
+#: experiment fields that have a command-line option of the same name
+_EXPERIMENT_OPTIONS = ("step_size", "stop_time", "output_interval", "algorithm")
+
+
 def apply_overrides(system, args):
     """The system with the command line's --set and experiment options applied."""
     if args.assignments:
         system = system.with_parameters(parse_assignments(args.assignments), key="--set")
-    changes = {}
-    for option, field in (("step_size", "step_size"), ("stop_time", "stop_time"),
-                          ("output_interval", "output_interval"), ("algorithm", "algorithm")):
-        value = getattr(args, option)
-        if value is not None:
-            changes[field] = value
-    return system.replace(**changes) if changes else system
+    from ..errors import ConfigError
+
+    changes = {field: getattr(args, field) for field in _EXPERIMENT_OPTIONS
+               if getattr(args, field) is not None}
+    if not changes:
+        return system
+    try:
+        return system.replace(**changes)
+    except ConfigError as exc:
+        field = exc.key.rpartition(".")[2] if exc.key else None
+        if field not in changes:
+            raise
+        # the value came from the command line, not from the file: say so
+        option = "--" + field.replace("_", "-")
+        raise ConfigError(f"{exc.rule} (given on the command line; the configuration is {exc.source})",
+                          key=option) from None
 
 
 def main(args: argparse.Namespace) -> int:
