@@ -234,12 +234,19 @@ def test_fmu_failure_mid_run(fmus, tmp_path, capsys, mode, status_name):
     np.testing.assert_allclose(data["time"], np.arange(21) * H, atol=1e-15)
 
 
-def test_failure_in_the_api_frees_every_instance(fmus):
+def test_a_fatal_foreign_pythonfmu_fmu_is_left_allocated_and_the_process_goes_on(fmus, caplog):
+    """Lag is a plain pythonfmu FMU: after fmi2Fatal pythonfmu 0.7.0 has already released its
+    Python objects, so the master must not free it (that would corrupt the heap); the other
+    instance is freed, and the same FMUs run again in this process."""
+    import gc
+
     system = loop_system(fmus, lag_parameters={"fail_at": 0.05})
-    result = cosim.simulate(system)
+    with caplog.at_level("WARNING"):
+        result = cosim.simulate(system)
     assert not result.completed and isinstance(result.error, FMICallError)
     assert result.error.status == "fatal" and result.steps == 5
-    # the same FMUs run again in this process: the failed instance was freed cleanly
+    assert "not calling fmi2FreeInstance after fmi2Fatal" in caplog.text
+    gc.collect()
     again = cosim.simulate(loop_system(fmus))
     assert again.completed
 
