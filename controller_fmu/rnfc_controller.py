@@ -254,12 +254,7 @@ class RNFCController(ProjectSlave):
                                   reference=self._external_reference())
         except (ValueError, FloatingPointError, ZeroDivisionError) as exc:
             # refused sample (bad h, non-finite control): the controller kept its state
-            self.log(
-                f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: "
-                f"{type(exc).__name__}: {exc}",
-                Fmi2Status.discard,
-            )
-            return False
+            return self._discard_step(current_time, step_size, exc)
         self._outputs = self._output_list(out, controller.ise, None)
         return True
 

@@ -357,6 +357,12 @@ class ProjectSlave(Fmi2Slave):
     def _time_for_log(self) -> float:
         return self._start_time
 
+    def _discard_step(self, current_time: float, step_size: float, exc: Exception) -> bool:
+        """Log why the model refused the step (fmi2Discard: its state stays) and return False."""
+        self.log(f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: "
+                 f"{type(exc).__name__}: {exc}", Fmi2Status.discard)
+        return False
+
     def _check_finite_inputs(self, names, values, time: float) -> str | None:
         """Message naming the first non-finite input among `values` (named by `names`), or None."""
         if all(map(math.isfinite, values)):  # the per-step path: no Python-level loop

@@ -195,12 +195,7 @@ class PendulumPlant(ProjectSlave):
         except (ValueError, FloatingPointError, RuntimeError) as exc:
             # refused or failed step (bad h, non-finite result, earlier failure): the
             # stepper kept the state before the call
-            self.log(
-                f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: "
-                f"{type(exc).__name__}: {exc}",
-                Fmi2Status.discard,
-            )
-            return False
+            return self._discard_step(current_time, step_size, exc)
         limit = self._v_divergence_limit
         if abs(x[0]) > limit or abs(x[2]) > limit:
             stepper.set_state(before)
