@@ -166,6 +166,46 @@ class UnitReal(Real):
         return node
 
 
+#: FMU libraries (paths) whose wrapper state is reset when this interpreter exits
+_LIBRARIES_RESET_AT_EXIT: set[str] = set()
+
+
+def _reset_wrapper_state(library: str) -> None:
+    """Drop pythonfmu's process-wide PyState while the C++ runtime is still intact.
+
+    pythonfmu 0.7.0 keeps a static ``std::shared_ptr<PyState>`` in the FMU library and
+    clears it again from an ELF destructor (``finalizePythonInterpreter``) at process
+    exit -- after the C++ static destructors have already destroyed that shared_ptr.
+    The destructor then releases freed memory: valgrind shows the invalid access, and
+    glibc aborted hosts at exit ("corrupted double-linked list", measured in this
+    project's tests) depending on heap layout.  Calling the library's own exported
+    ``finalizePythonInterpreter`` from Python's atexit, which runs before those C++
+    destructors, empties the shared_ptr while it is alive, so the late call does
+    nothing.  Live instances keep their own copies; a later instantiate makes a new one.
+    """
+    import os
+
+    try:
+        handle = ctypes.CDLL(library, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
+    except OSError:
+        return  # already unloaded: its destructors have run, nothing is left to reset
+    reset = getattr(handle, "finalizePythonInterpreter", None)
+    if reset is not None:
+        reset()
+
+
+def _reset_wrapper_state_at_exit(resources: Path, model_identifier: str) -> None:
+    import atexit
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return  # Windows runs the reset from DllMain at DLL_PROCESS_DETACH, in order
+    library = str(resources.parent / "binaries" / "linux64" / f"{model_identifier}.so")
+    if library not in _LIBRARIES_RESET_AT_EXIT and Path(library).is_file():
+        _LIBRARIES_RESET_AT_EXIT.add(library)
+        atexit.register(_reset_wrapper_state, library)
+
+
 def _bundle_hash(resources: Path) -> str | None:
     try:
         return json.loads((resources / BUILD_INFO_FILE).read_text(encoding="utf-8"))["source_hash"]
@@ -197,6 +237,8 @@ class ProjectSlave(Fmi2Slave):
             self.guid = str(uuid.uuid5(uuid.NAMESPACE_URL, f"rnfc-cosim:{type(self).__name__}:source-tree"))
         self._check_bundle()
         self._forget_duplicate_path_entries()
+        if self.resources is not None:
+            _reset_wrapper_state_at_exit(Path(self.resources).resolve(), type(self).__name__)
         self._initialized = False
         self._start_time = 0.0
         self._fixed_names: set[str] = set()
