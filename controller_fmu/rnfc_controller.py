@@ -145,9 +145,6 @@ class RNFCController(ProjectSlave):
         self._time = 0.0
 
     # ------------------------------------------------------------------ helpers
-    def _parameter_values(self) -> dict:
-        return {spec.name: getattr(self, "_v_" + spec.name) for spec in PARAMETERS}
-
     def _make_controller(self) -> RNFCModel:
         """The fmu_src controller for the current parameter values (cached while they hold)."""
         key = tuple(self._parameter_values().items())
@@ -260,26 +257,12 @@ class RNFCController(ProjectSlave):
 
     # ------------------------------------------------------------------ FMU state
     def _get_state(self) -> dict:
-        state = {}
-        state.update(
-            parameters=self._parameter_values(),
-            inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
-            initialized=self._initialized,
-            start_time=self._start_time,
-            time=self._time,
-            outputs=None if self._outputs is None else self._materialized_outputs(),
-            controller=None if not self._initialized else self._controller.get_state(),
-        )
-        return state
+        return {**self._common_state(),
+                "outputs": None if self._outputs is None else self._materialized_outputs(),
+                "controller": None if not self._initialized else self._controller.get_state()}
 
     def _set_state(self, state: dict) -> None:
-        for name, value in state["parameters"].items():
-            setattr(self, "_v_" + name, value)
-        for name, value in state["inputs"].items():
-            setattr(self, "_v_" + name, value)
-        self._start_time = state["start_time"]
-        self._time = state["time"]
-        self._initialized = state["initialized"]
+        self._restore_common_state(state)
         self._outputs = None if state["outputs"] is None else list(state["outputs"])
         self._preview_key = None
         if state["controller"] is not None:

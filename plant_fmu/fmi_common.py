@@ -330,6 +330,8 @@ class ProjectSlave(Fmi2Slave):
         ``self._outputs[i]`` after the first step and ``self._preview_outputs()[i]`` before
         it; an entry left None is derived when first read (`_fill_derived_outputs`).
         """
+        self._parameter_specs = tuple(parameters)
+        self._input_specs = tuple(inputs)
         for spec in parameters:
             setattr(self, "_v_" + spec.name, defaults[spec.name])
             self._declare_attribute(spec, _CONVERTERS[spec.kind])
@@ -339,6 +341,28 @@ class ProjectSlave(Fmi2Slave):
         self._outputs: list | None = None
         for index, spec in enumerate(outputs):
             self._declare(spec, getter=self._output_getter(index), setter=None)
+
+    def _parameter_values(self) -> dict:
+        """FMI parameter name -> current value."""
+        return {spec.name: getattr(self, "_v_" + spec.name) for spec in self._parameter_specs}
+
+    def _common_state(self) -> dict:
+        """The part of the FMU state both adapters share: start values, inputs and clock."""
+        return {
+            "parameters": self._parameter_values(),
+            "inputs": {spec.name: getattr(self, "_v_" + spec.name) for spec in self._input_specs},
+            "initialized": self._initialized,
+            "start_time": self._start_time,
+            "time": self._time,
+        }
+
+    def _restore_common_state(self, state: dict) -> None:
+        """Undo `_common_state`."""
+        for name, value in {**state["parameters"], **state["inputs"]}.items():
+            setattr(self, "_v_" + name, value)
+        self._start_time = state["start_time"]
+        self._time = state["time"]
+        self._initialized = state["initialized"]
 
     def _output_getter(self, index: int) -> Callable:
         def getter():

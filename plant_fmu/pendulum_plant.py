@@ -211,30 +211,13 @@ class PendulumPlant(ProjectSlave):
         return True
 
     # ------------------------------------------------------------------ FMU state
-    def _parameter_values(self) -> dict:
-        return {spec.name: getattr(self, "_v_" + spec.name) for spec in PARAMETERS}
-
     def _get_state(self) -> dict:
-        state = {}
-        state.update(
-            parameters=self._parameter_values(),
-            inputs={spec.name: getattr(self, "_v_" + spec.name) for spec in INPUTS},
-            initialized=self._initialized,
-            start_time=self._start_time,
-            time=self._time,
-            stepper=None if self._stepper is None else self._stepper.get_state(),
-        )
-        return state
+        return {**self._common_state(),
+                "stepper": None if self._stepper is None else self._stepper.get_state()}
 
     def _set_state(self, state: dict) -> None:
         rebuild = state["parameters"] != self._parameter_values() or self._stepper is None
-        for name, value in state["parameters"].items():
-            setattr(self, "_v_" + name, value)
-        for name, value in state["inputs"].items():
-            setattr(self, "_v_" + name, value)
-        self._start_time = state["start_time"]
-        self._time = state["time"]
-        self._initialized = state["initialized"]
+        self._restore_common_state(state)
         if state["stepper"] is None:
             self._model = self._stepper = self._outputs = None
             return
