@@ -21,7 +21,6 @@ import datetime
 import io
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -35,7 +34,8 @@ from ..errors import UsageError
 from ..results import atomic_write_bytes
 from ..system import SystemDescription, parse_value
 from .metrics import BasisConditioning, JointMetrics, basis_conditioning, joint_metrics
-from .runner import Case, CaseRun, ensure_fmus, paper_system, run_cases
+from .runner import (Case, CaseRun, SettingsProblems, ensure_fmus, paper_system, run_cases,
+                     whole_multiple)
 
 __all__ = ["PaperSettings", "PaperResult", "CaseSummary", "paper_cases", "validate_paper_settings",
            "check_paper_settings", "run_paper", "summarize_case", "write_traces", "read_trace"]
@@ -98,25 +98,18 @@ class PaperSettings:
 
 def validate_paper_settings(settings: PaperSettings) -> list[str]:
     """Every problem with `settings` (empty when they are usable)."""
-    problems = []
-
-    def positive(name, value):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            problems.append(f"{name}: must be a finite positive number, got {value!r}")
-            return False
-        return True
+    problems = SettingsProblems()
+    positive = problems.positive
 
     if positive("step-size", settings.step_size) and positive("stop-time", settings.stop_time):
-        steps = settings.stop_time / settings.step_size
-        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        if not whole_multiple(settings.stop_time, settings.step_size):
             problems.append(f"stop-time: {settings.stop_time!r} s is not a whole number of steps of "
                             f"{settings.step_size!r} s")
         if not (0 <= settings.settle_time < settings.stop_time):
             problems.append(f"settle-time: must be in [0, stop-time = {settings.stop_time!r}) s, "
                             f"got {settings.settle_time!r}")
         if settings.output_interval is not None and positive("output-interval", settings.output_interval):
-            ratio = settings.output_interval / settings.step_size
-            if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            if not whole_multiple(settings.output_interval, settings.step_size):
                 problems.append(f"output-interval: {settings.output_interval!r} s is not a multiple of "
                                 f"the step size {settings.step_size!r} s")
     if not settings.rhos:
@@ -126,9 +119,8 @@ def validate_paper_settings(settings: PaperSettings) -> list[str]:
     if len(set(settings.rhos) | set(settings.extra_rhos)) != len(settings.rhos) + len(settings.extra_rhos):
         problems.append("rho: each attenuation level may appear once (in --rho and --extra-rho together)")
     positive("better-width", settings.better_width)
-    if not (isinstance(settings.jobs, int) and settings.jobs >= 1):
-        problems.append(f"jobs: must be a positive integer, got {settings.jobs!r}")
-    return problems
+    problems.worker_count(settings.jobs)
+    return list(problems)
 
 
 def check_paper_settings(settings: PaperSettings) -> None:

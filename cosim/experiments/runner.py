@@ -6,6 +6,8 @@ A *case* is the paper's set-up with a few start values changed (``controller.rho
 """
 from __future__ import annotations
 
+import math
+
 import logging
 import multiprocessing
 import sys
@@ -82,6 +84,27 @@ class CaseRun:
     error: str
     wall_time: float
     manifest: dict
+
+
+class SettingsProblems(list):
+    """The problems found in an experiment's settings, with the checks both commands share."""
+
+    def positive(self, name: str, value) -> bool:
+        """Note a problem unless `value` is a finite number > 0; return whether it is."""
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            self.append(f"{name}: must be a finite positive number, got {value!r}")
+            return False
+        return True
+
+    def worker_count(self, jobs) -> None:
+        if not (isinstance(jobs, int) and jobs >= 1):
+            self.append(f"jobs: must be a positive integer, got {jobs!r}")
+
+
+def whole_multiple(span: float, step: float) -> bool:
+    """True when `span` is a whole number (>= 1) of `step`, to rounding (1e-9 relative)."""
+    ratio = span / step
+    return round(ratio) >= 1 and abs(ratio - round(ratio)) <= 1e-9 * max(1.0, ratio)
 
 
 def find_paper_config(config: str | Path | None = None) -> Path:

@@ -38,7 +38,7 @@ from ..errors import UsageError
 from ..results import atomic_write_bytes
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
-from .runner import Case, ensure_fmus, paper_system, run_cases
+from .runner import Case, SettingsProblems, ensure_fmus, paper_system, run_cases, whole_multiple
 
 __all__ = ["StepStudySettings", "StepPoint", "StabilityLimit", "StepStudyResult", "validate_step_study_settings",
            "check_step_study_settings", "run_step_study", "EXPECTED_LIMITS"]
@@ -94,20 +94,10 @@ class StepStudySettings:
     jobs: int = field(default_factory=_default_jobs)
 
 
-def _whole_steps(span: float, step: float) -> bool:
-    ratio = span / step
-    return round(ratio) >= 1 and abs(ratio - round(ratio)) <= 1e-9 * max(1.0, ratio)
-
-
 def validate_step_study_settings(settings: StepStudySettings) -> list[str]:
     """Every problem with `settings` (empty when usable)."""
-    problems = []
-
-    def positive(name, value) -> bool:
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            problems.append(f"{name}: must be a finite positive number, got {value!r}")
-            return False
-        return True
+    problems = SettingsProblems()
+    positive = problems.positive
 
     if not settings.rhos:
         problems.append("rho: give at least one attenuation level")
@@ -117,7 +107,7 @@ def validate_step_study_settings(settings: StepStudySettings) -> list[str]:
         problems.append("steps: give at least one communication step")
     if positive("stop-time", settings.stop_time):
         for step in settings.steps:
-            if positive("steps", step) and not _whole_steps(settings.stop_time, step):
+            if positive("steps", step) and not whole_multiple(settings.stop_time, step):
                 problems.append(f"steps: {step!r} s does not divide the stop time {settings.stop_time!r} s "
                                 "into whole steps")
         if not (0 <= settings.settle_time < settings.stop_time):
@@ -125,9 +115,8 @@ def validate_step_study_settings(settings: StepStudySettings) -> list[str]:
     positive("error-limit", settings.error_limit)
     if not (0 < settings.rel_tol < 1):
         problems.append(f"rel-tol: must be in (0, 1), got {settings.rel_tol!r}")
-    if not (isinstance(settings.jobs, int) and settings.jobs >= 1):
-        problems.append(f"jobs: must be a positive integer, got {settings.jobs!r}")
-    return problems
+    problems.worker_count(settings.jobs)
+    return list(problems)
 
 
 def check_step_study_settings(settings: StepStudySettings) -> None:
