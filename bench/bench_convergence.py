@@ -1,7 +1,7 @@
 """Convergence of the sampled closed loop to the continuous-time loop as h -> 0.
 
 For each rho, the paper's closed loop (experiments/paper.toml set-up, via
-``cosim.reference_traces.case_system``) is run with
+``cosim.traces.generators.case_system``) is run with
 :func:`fmu_src.closed_loop.simulate_sampled` -- the same discretisation as the
 FMU co-simulation, which tests/test_reference_traces.py shows agree to rounding
 error -- at h = 0.5 ms / 2^j, and compared with
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.reference_traces import (case_system, case_system_data, controller_parameters_from_fmu,
+from cosim.traces.generators import (case_system, case_system_data, controller_parameters_from_fmu,
                                     plant_parameters_from_fmu)
 from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_continuous, simulate_sampled
 
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         if args.master:
             sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
             from trace_support import simulate_isolated
-            from cosim.fmu_build import build_fmus
+            from cosim.fmus.build import build_fmus
             work = Path(tempfile.mkdtemp(prefix="bench-convergence-"))
             if fmus is None:
                 fmus = build_fmus(work / "fmus", force=True)

@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 import cosim  # noqa: E402
-from cosim.system import system_from_dict  # noqa: E402
+from cosim.master.loading import system_from_dict  # noqa: E402
 from master_fixtures import build_fmu  # noqa: E402
 
 H = 1e-3

@@ -1,0 +1,1 @@
+"""The RNFCController FMU adapter: declares the controller's FMI variables and forwards to ``fmu_src.rnfc``."""

@@ -12,7 +12,7 @@ current inputs, with ise = 0.
 ``r_weight`` = 0 (the default) means R = 2 rho^2 I, the paper's choice.
 
 The build (`cosim.fmu_build`) turns this file into a uniquely named slave module, with
-its ``fmu_src`` and ``plant_fmu.fmi_common`` imports rewritten to the FMU's bundle
+its ``fmu_src`` and ``fmu_common.fmi_base`` imports rewritten to the FMU's bundle
 package and `BUILD_INFO` filled in.
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pythonfmu.enums import Fmi2Status
 from fmu_src.reference import ReferenceTrajectory, Sinusoid
 from fmu_src.rnfc import RNFCController as RNFCModel
 from fmu_src.rnfc import RNFCParameters
-from plant_fmu.fmi_common import ProjectSlave, VariableSpec
+from fmu_common.fmi_base import ProjectSlave, VariableSpec
 
 #: Filled in by the build; None when the adapter runs from the source tree.
 BUILD_INFO = None

@@ -18,7 +18,7 @@ import logging
 import sys
 
 from . import __version__
-from .errors import ConfigError, UsageError
+from .master.errors import ConfigError, UsageError
 
 #: sub-command name -> module under cosim.commands
 COMMANDS = {

@@ -10,7 +10,7 @@ This module holds no physics and no control math. It provides
   changes to fixed parameters after initialisation, and turns every Python exception
   into a logged message plus an FMI status.
 
-It imports nothing from ``fmu_src``. The build (`cosim.fmu_build`) copies it into each
+It imports nothing from ``fmu_src``. The build (`cosim.fmus.build`) copies it into each
 FMU's uniquely named bundle package, next to the copy of ``fmu_src``, so that its
 ``__file__`` tells which bundle is running.
 

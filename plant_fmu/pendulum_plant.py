@@ -7,7 +7,7 @@ Semantics (FMU_SRC_API.md, "Co-simulation semantics"): the outputs after
 mode) they are the initial state given by ``q1_0 ... dq2_0``.
 
 The build (`cosim.fmu_build`) turns this file into a uniquely named slave module, with
-its ``fmu_src`` and ``plant_fmu.fmi_common`` imports rewritten to the FMU's bundle
+its ``fmu_src`` and ``fmu_common.fmi_base`` imports rewritten to the FMU's bundle
 package and `BUILD_INFO` filled in.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ from fmu_src.pendulum import (
     PendulumStepper,
     StepperSettings,
 )
-from plant_fmu.fmi_common import ProjectSlave, VariableSpec
+from fmu_common.fmi_base import ProjectSlave, VariableSpec
 
 #: Filled in by the build; None when the adapter runs from the source tree.
 BUILD_INFO = None

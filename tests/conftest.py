@@ -10,7 +10,7 @@ def built_fmus(tmp_path_factory):
 
     Returns a dict ``{"PendulumPlant": Path, "RNFCController": Path}``.
     """
-    from cosim.fmu_build import build_fmus
+    from cosim.fmus.build import build_fmus
 
     out = tmp_path_factory.mktemp("fmus")
     return build_fmus(out, force=True)

@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from cosim.reference_traces import (case_system, case_system_data, controller_parameters_from_fmu,
+from cosim.traces.generators import (case_system, case_system_data, controller_parameters_from_fmu,
                                     plant_parameters_from_fmu)
 from fmu_src.closed_loop import ClosedLoopSetup, simulate_continuous
 

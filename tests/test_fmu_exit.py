@@ -4,7 +4,7 @@ pythonfmu 0.7.0's C wrapper clears a static ``shared_ptr<PyState>`` from an ELF
 destructor after the C++ static destructors have destroyed it; in this project's
 tests that aborted child processes at exit ("corrupted double-linked list"), depending
 on heap layout. The adapters reset that state from Python's atexit
-(``plant_fmu/fmi_common.py``). valgrind sees the invalid access deterministically, so
+(``fmu_common/fmi_base.py``). valgrind sees the invalid access deterministically, so
 the test runs a small host under valgrind twice: with the reset (no invalid access) and
 with it taken away (the access is there: the check can fail).
 """
@@ -37,7 +37,7 @@ slave.terminate()
 slave.freeInstance()
 if variant == "without-reset":  # pythonfmu 0.7.0 as it ships
     for name, module in list(sys.modules.items()):
-        if name.endswith(".fmi_common") and hasattr(module, "_reset_wrapper_state"):
+        if name.endswith(".fmi_base") and hasattr(module, "_reset_wrapper_state"):
             atexit.unregister(module._reset_wrapper_state)
 # no freeLibrary: the library stays loaded until exit, as in most hosts
 """

@@ -20,7 +20,7 @@ def test_fmpy_validate_reports_no_problems(built_fmus):
 
 def test_build_records_hash_version_and_unique_names(built_fmus):
     from cosim import __version__
-    from cosim.fmu_build import FMU_SPECS, source_hash
+    from cosim.fmus.build import FMU_SPECS, source_hash
 
     seen = set()
     for spec in FMU_SPECS:
@@ -35,14 +35,14 @@ def test_build_records_hash_version_and_unique_names(built_fmus):
         assert f'guid="{info["guid"]}"' in description
         assert f"source sha256 {digest}" in description and f'version="{__version__}"' in description
         assert module == info["module"] == f"{spec.prefix}_{digest[:8]}"
-        assert f"resources/{info['package']}/fmi_common.py" in names
+        assert f"resources/{info['package']}/fmi_base.py" in names
         assert 'canGetAndSetFMUstate="true"' in description and 'canSerializeFMUstate="true"' in description
         seen.update((info["module"], info["package"]))
     assert len(seen) == 4
 
 
 def test_rebuild_is_skipped_and_guid_is_stable(built_fmus, tmp_path):
-    from cosim.fmu_build import build_fmus, read_build_info
+    from cosim.fmus.build import build_fmus, read_build_info
 
     first = build_fmus(tmp_path)
     stamps = {name: path.stat().st_mtime_ns for name, path in first.items()}
@@ -55,7 +55,7 @@ def test_rebuild_is_skipped_and_guid_is_stable(built_fmus, tmp_path):
 
 
 def test_slave_generation_refuses_unrewritable_imports():
-    from cosim.fmu_build import _generate_slave
+    from cosim.fmus.build import _generate_slave
 
     with pytest.raises(RuntimeError, match="cannot rewrite"):
         _generate_slave("import fmu_src.pendulum\nBUILD_INFO = None\n", package="p", adapter_package="plant_fmu",

@@ -13,7 +13,7 @@ import pytest
 
 import cosim
 from cosim.cli import main as cli_main
-from cosim.errors import ConfigError
+from cosim.master.errors import ConfigError
 
 from master_fixtures import import_slave
 

@@ -29,11 +29,11 @@ def test_ci_runs_the_readme_install_and_test_commands():
 
 @pytest.mark.fmu
 def test_variable_tables_match_the_fmus(built_fmus):
-    from cosim.fmu_docs import variable_table
+    from cosim.fmus.docs import variable_table
 
     for name, path in built_fmus.items():
         heading = f"#### {name}\n\n"
         assert heading in README, name
         documented = README.split(heading, 1)[1].split("\n\n", 1)[0].strip()
         assert documented == variable_table(path), f"README table of {name} is stale: " \
-            "regenerate it with python -m cosim.fmu_docs build/fmus/*.fmu"
+            "regenerate it with python -m cosim.fmus.docs build/fmus/*.fmu"

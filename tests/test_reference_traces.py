@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from cosim import cli
-from cosim.crosscheck import MAX_FILE_BYTES, case_paths, read_case, validate_names
-from cosim.reference_traces import (CASE_NAMES, CASES, COMMAND, PAPER_CONTROLLER_PARAMETERS,
+from cosim.traces.crosscheck import MAX_FILE_BYTES, case_paths, read_case, validate_names
+from cosim.traces.generators import (CASE_NAMES, CASES, COMMAND, PAPER_CONTROLLER_PARAMETERS,
                                     PAPER_EXPERIMENT, PAPER_PLANT_PARAMETERS, PLAYER_MODEL,
                                     case_definition, case_system, case_system_data)
-from cosim.system import read_model_info
-from cosim.validation import ToleranceMethod, compare_traces
+from cosim.master.model_info import read_model_info
+from cosim.traces.validation import ToleranceMethod, compare_traces
 
 from trace_support import build_player, simulate_isolated
 

@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from cosim.results import atomic_write_bytes
+from cosim.master.results import atomic_write_bytes
 
 
 def test_atomic_write_gives_the_mode_of_a_plain_open(tmp_path):

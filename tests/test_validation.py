@@ -1,4 +1,4 @@
-"""Tests of cosim.crosscheck (trace files) and cosim.validation (the validator and its CLI)."""
+"""Tests of cosim.traces.crosscheck (trace files) and cosim.traces.validation (the validator and its CLI)."""
 from __future__ import annotations
 
 import json
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from cosim import cli
-from cosim.crosscheck import (MAX_FILE_BYTES, CrossCheckCase, ExperimentOptions, Provenance,
+from cosim.traces.crosscheck import (MAX_FILE_BYTES, CrossCheckCase, ExperimentOptions, Provenance,
                               Trace, read_case, read_csv, read_opt, validate_names,
                               validate_trace, write_case, write_csv, write_opt)
-from cosim.errors import ConfigError
-from cosim.validation import (BandMethod, ToleranceMethod, TubeMethod, _range_extrema,
+from cosim.master.errors import ConfigError
+from cosim.traces.validation import (BandMethod, ToleranceMethod, TubeMethod, _range_extrema,
                               compare_traces, match_columns, nominal_values, write_failure_plots)
 
 TIME = np.linspace(0.0, 10.0, 2001)  # 5 ms grid

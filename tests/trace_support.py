@@ -14,7 +14,7 @@ process share ``sys.modules`` and may share shared-library names.
 
 Isolation.  :func:`simulate_isolated` runs one co-simulation through ``cosim.simulate``
 in a fresh Python process (this file run as a script) and returns the result as a
-:class:`cosim.crosscheck.Trace`.  The project's FMUs refuse to be instantiated twice in
+:class:`cosim.traces.crosscheck.Trace`.  The project's FMUs refuse to be instantiated twice in
 one process when the master has extracted them to a new folder each run (their bundle
 check, FMI-NOTES: "load the two in separate processes"), so each run gets a process.
 """
@@ -140,7 +140,7 @@ def simulate_isolated(system_data: dict, work_dir: str | Path, *, tag: str,
     AssertionError
         When the run did not complete; the message holds the child's stderr.
     """
-    from cosim.crosscheck import read_csv
+    from cosim.traces.crosscheck import read_csv
 
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -158,8 +158,8 @@ def _run_child(config_path: str, result_path: str) -> int:
     import time
 
     import cosim
-    from cosim.results import write_csv
-    from cosim.system import system_from_dict
+    from cosim.master.results import write_csv
+    from cosim.master.loading import system_from_dict
 
     data = json.loads(Path(config_path).read_text(encoding="utf-8"))
     system = system_from_dict(data, base_dir=tempfile.gettempdir(), source=config_path)

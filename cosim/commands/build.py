@@ -23,7 +23,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..fmu_build import build_fmus
+    from ..fmus.build import build_fmus
 
     try:
         paths = build_fmus(args.out, force=args.force)

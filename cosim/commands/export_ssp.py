@@ -19,7 +19,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .. import load_system
-    from ..ssp import export_ssp
+    from ..master.ssp import export_ssp
     from .run import parse_assignments
 
     system = load_system(args.config)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ..errors import SimulationError
+from ..master.errors import SimulationError
 from ._options import add_location_arguments, location_words, positive_float, worker_count
 
 HELP = "reproduce the paper's experiment (Fig. 4-6, summary, ablation) through the master"

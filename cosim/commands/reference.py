@@ -1,6 +1,6 @@
 """``rnfc-cosim reference``: regenerate the reference traces from fmu_src.
 
-Writes every case of :data:`cosim.reference_traces.CASES` (or those named by
+Writes every case of :data:`cosim.traces.generators.CASES` (or those named by
 ``--cases``) in the FMI cross-check layout into ``--out`` (default
 ``tests/reference``) and prints one line per case with its file sizes.
 
@@ -26,7 +26,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``reference``; return the exit status."""
-    from ..reference_traces import CASES, format_command, generate_references
+    from ..traces.generators import CASES, format_command, generate_references
 
     if args.list:
         width = max(len(case.name) for case in CASES)

@@ -27,7 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def parse_assignments(assignments: list[str]) -> dict[str, str]:
     """``["a.b=1", ...]`` -> ``{"a.b": "1"}``; UsageError for an item without '='."""
-    from ..errors import UsageError
+    from ..master.errors import UsageError
 
     values: dict[str, str] = {}
     for item in assignments:
@@ -46,7 +46,7 @@ def apply_overrides(system, args):
     """The system with the command line's --set and experiment options applied."""
     if args.assignments:
         system = system.with_parameters(parse_assignments(args.assignments), key="--set")
-    from ..errors import ConfigError
+    from ..master.errors import ConfigError
 
     changes = {field: getattr(args, field) for field in _EXPERIMENT_OPTIONS
                if getattr(args, field) is not None}

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ..errors import SimulationError
+from ..master.errors import SimulationError
 from ._options import add_location_arguments, location_words, positive_float, worker_count
 
 HELP = "sweep the communication step per rho: largest stable step and error growth (plot and tables)"

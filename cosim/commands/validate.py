@@ -11,8 +11,8 @@ import logging
 import math
 from pathlib import Path
 
-from ..errors import UsageError
-from ..validation import (BandMethod, ToleranceMethod, TubeMethod, nominal_values,
+from ..master.errors import UsageError
+from ..traces.validation import (BandMethod, ToleranceMethod, TubeMethod, nominal_values,
                           validate_files, write_failure_plots)
 
 HELP = "validate a result CSV against a reference CSV (tolerance, tube or band)"

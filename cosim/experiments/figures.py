@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..results import atomic_write_bytes
+from ..master.results import atomic_write_bytes
 
 __all__ = ["tracking_figure", "ise_figure", "step_study_figure", "DPI"]
 

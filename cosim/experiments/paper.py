@@ -30,9 +30,10 @@ from typing import Sequence
 import numpy as np
 
 from .. import __version__
-from ..errors import UsageError
-from ..results import atomic_write_bytes
-from ..system import SystemDescription, parse_value
+from ..master.errors import UsageError
+from ..master.results import atomic_write_bytes
+from ..master.description import SystemDescription
+from ..master.model_info import parse_value
 from .metrics import BasisConditioning, JointMetrics, basis_conditioning, joint_metrics
 from .runner import (Case, CaseRun, SettingsProblems, ensure_fmus, paper_system, run_cases,
                      whole_multiple)
@@ -124,7 +125,7 @@ def validate_paper_settings(settings: PaperSettings) -> list[str]:
 
 
 def check_paper_settings(settings: PaperSettings) -> None:
-    """Raise :class:`~cosim.errors.UsageError` with every problem of `settings`."""
+    """Raise :class:`~cosim.master.errors.UsageError` with every problem of `settings`."""
     problems = validate_paper_settings(settings)
     if problems:
         raise UsageError("; ".join(problems))

@@ -17,8 +17,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..system import SystemDescription, load_system, system_from_dict
+from ..master.errors import ConfigError
+from ..master.description import SystemDescription
+from ..master.loading import load_system, system_from_dict
 
 __all__ = ["Case", "CaseRun", "find_paper_config", "ensure_fmus", "paper_system", "run_cases"]
 
@@ -75,7 +76,7 @@ class CaseRun:
     wall_time : float
         Seconds the co-simulation took (instantiation to freeing).
     manifest : dict
-        The run.json content of :func:`cosim.results.manifest` (provenance).
+        The run.json content of :func:`cosim.master.results.manifest` (provenance).
     """
 
     case: Case
@@ -135,7 +136,7 @@ def ensure_fmus(fmu_dir: str | Path) -> dict[str, Path]:
     dict
         ``{"PendulumPlant": Path, "RNFCController": Path}``.
     """
-    from ..fmu_build import build_fmus
+    from ..fmus.build import build_fmus
 
     return build_fmus(Path(fmu_dir))
 
@@ -186,8 +187,8 @@ def _case_system(system: SystemDescription, case: Case) -> SystemDescription:
 
 def _run_one(config: dict, source: str | None, case: Case) -> CaseRun:
     """Worker: build the system from its resolved configuration and co-simulate `case`."""
-    from ..api import simulate
-    from ..results import manifest
+    from ..master.api import simulate
+    from ..master.results import manifest
 
     system = _case_system(system_from_dict(config, source=source), case)
     result = simulate(system, progress=False)

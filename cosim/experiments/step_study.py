@@ -34,8 +34,8 @@ from typing import Sequence
 import numpy as np
 
 from .. import __version__
-from ..errors import UsageError
-from ..results import atomic_write_bytes
+from ..master.errors import UsageError
+from ..master.results import atomic_write_bytes
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
 from .runner import Case, SettingsProblems, ensure_fmus, paper_system, run_cases, whole_multiple
@@ -120,7 +120,7 @@ def validate_step_study_settings(settings: StepStudySettings) -> list[str]:
 
 
 def check_step_study_settings(settings: StepStudySettings) -> None:
-    """Raise :class:`~cosim.errors.UsageError` with every problem of `settings`."""
+    """Raise :class:`~cosim.master.errors.UsageError` with every problem of `settings`."""
     problems = validate_step_study_settings(settings)
     if problems:
         raise UsageError("; ".join(problems))

@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..results import atomic_write_bytes
+from ..master.results import atomic_write_bytes
 
 __all__ = ["SUMMARY_COLUMNS", "CONDITIONING_COLUMNS", "write_summary_csv", "write_conditioning_csv",
            "write_summary_md", "claims", "ablation_findings"]

@@ -1,6 +1,6 @@
 """The README's variable tables, generated from an FMU's modelDescription.
 
-Run ``python -m cosim.fmu_docs build/fmus/PendulumPlant.fmu build/fmus/RNFCController.fmu``
+Run ``python -m cosim.fmus.docs build/fmus/PendulumPlant.fmu build/fmus/RNFCController.fmu``
 to print them; ``tests/test_readme.py`` checks that the README carries exactly these tables.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Stepping algorithms: how the instances step and exchange values in one base step.
 
 An algorithm moves values along connections and steps the instances.  It owns no
-files, no time keeping and no printing: the :class:`~cosim.execution.Execution`
+files, no time keeping and no printing: the :class:`~cosim.master.execution.Execution`
 computes the time ``t_k = t0 + k h`` of base step ``k`` and calls the algorithm.
 
 Call order (as libcosim's ``algorithm``)::
@@ -9,7 +9,7 @@ Call order (as libcosim's ``algorithm``)::
     algorithm.setup(instances, order)     # once, after initialisation
     algorithm.step(k, t_k)                # for k = 0, 1, ..., K - 1
 
-Each entry of ``instances`` is an :class:`~cosim.execution.InstanceRuntime` with
+Each entry of ``instances`` is an :class:`~cosim.master.execution.InstanceRuntime` with
 
 * ``multiple`` -- it steps at base steps ``k`` with ``k % multiple == 0``;
 * ``step_size(k)`` -- the size of the step that starts at base step ``k``

@@ -17,7 +17,7 @@ from .errors import SimulationError
 from .execution import Execution
 from .observers import Observer, ProgressBar, TimeSeriesRecorder
 from .results import MANIFEST_FORMAT, SimulationResult, manifest, write_csv, write_manifest
-from .system import SystemDescription
+from .description import SystemDescription
 
 __all__ = ["simulate", "run_to_directory"]
 

@@ -7,6 +7,8 @@ FMI function and the status it returned.
 """
 from __future__ import annotations
 
+import difflib
+
 
 class CosimError(Exception):
     """Base class of every error raised by :mod:`cosim`."""
@@ -91,3 +93,9 @@ class FMICallError(SimulationError):
 
 class ValidationFailure(CosimError):
     """A result trace does not match its reference (exit status 1)."""
+
+
+def did_you_mean(word: str, choices) -> str:
+    """`` (did you mean 'x'?)`` for the closest of `choices` to `word`, or an empty string."""
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""

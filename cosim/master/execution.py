@@ -36,7 +36,7 @@ from .algorithms import Algorithm, make_algorithm
 from .errors import SimulationError
 from .observers import Observer
 from .slaves import FMUSlave, InProcessSlave, Slave, value_dtype
-from .system import SystemDescription
+from .description import SystemDescription
 
 __all__ = ["Execution", "InstanceRuntime"]
 
@@ -48,7 +48,7 @@ def _kind(var_type: str) -> str:
 
 
 class InstanceRuntime:
-    """One instance as the algorithm sees it (see :mod:`cosim.algorithms`)."""
+    """One instance as the algorithm sees it (see :mod:`cosim.master.algorithms`)."""
 
     __slots__ = ("name", "slave", "multiple", "fetch", "publish", "do_step", "sources",
                  "_macro_step", "_final_start", "_final_size")
@@ -90,7 +90,7 @@ def _chain(calls: Sequence[Callable[[], None]]) -> Callable[[], None] | None:
 
 
 class Execution:
-    """Runs one co-simulation of a :class:`~cosim.system.SystemDescription`.
+    """Runs one co-simulation of a :class:`~cosim.master.description.SystemDescription`.
 
     Use as a context manager, so that every instance is terminated and freed and the
     extracted FMUs are deleted, whatever happens::

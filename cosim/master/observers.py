@@ -1,6 +1,6 @@
 """Observers: they only read.  A time-series recorder and a progress bar.
 
-The :class:`~cosim.execution.Execution` calls, in this order::
+The :class:`~cosim.master.execution.Execution` calls, in this order::
 
     observer.started(columns=..., sample_count=..., system=...)   # after initialisation
     observer.sampled(step, time, values)     # at t0 and after every output interval

@@ -16,7 +16,7 @@ accessors made by :meth:`make_getter` / :meth:`make_setter`,
 ``exit_initialization_mode``, ``do_step`` repeatedly, ``close`` (terminate when
 allowed, then free; always safe to call, also after a failure).
 
-Every failed call raises :class:`~cosim.errors.FMICallError` naming the
+Every failed call raises :class:`~cosim.master.errors.FMICallError` naming the
 instance, the FMI function, the status and the instance's recent log lines.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .errors import FMICallError, SimulationError
-from .system import ModelInfo, VariableInfo
+from .model_info import ModelInfo, VariableInfo
 
 __all__ = ["Slave", "FMUSlave", "InProcessSlave", "STATUS_NAMES", "value_dtype", "LOG_LINES_KEPT"]
 

@@ -17,7 +17,7 @@ from xml.etree import ElementTree as ET
 
 from .errors import ConfigError
 from .results import atomic_write_bytes
-from .system import SystemDescription
+from .description import SystemDescription
 
 __all__ = ["export_ssp", "ANNOTATION_TYPE"]
 

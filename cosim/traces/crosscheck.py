@@ -37,7 +37,7 @@ from typing import Any, Collection, Mapping, Sequence
 
 import numpy as np
 
-from .errors import ConfigError
+from ..master.errors import ConfigError
 
 __all__ = [
     "MAX_FILE_BYTES",
@@ -173,7 +173,7 @@ def validate_trace(trace: Trace) -> list[str]:
 
 
 def check_trace(trace: Trace, *, source: str | None = None) -> None:
-    """Raise :class:`~cosim.errors.ConfigError` naming every rule ``trace`` breaks."""
+    """Raise :class:`~cosim.master.errors.ConfigError` naming every rule ``trace`` breaks."""
     problems = validate_trace(trace)
     if problems:
         raise ConfigError("; ".join(problems), source=source)
@@ -426,7 +426,7 @@ def read_opt(path: str | Path) -> ExperimentOptions:
 
     Lines are ``Key, value``; text after ``//`` is a comment.  Keys other
     than the four required ones and ``AbsTol`` (e.g. ``SolverType``) are
-    ignored.  Raises :class:`~cosim.errors.ConfigError` naming the file and
+    ignored.  Raises :class:`~cosim.master.errors.ConfigError` naming the file and
     the missing or malformed key.
     """
     source = str(path)
@@ -502,7 +502,7 @@ class Provenance:
     @classmethod
     def now(cls, *, command: str, settings: Mapping[str, Any]) -> "Provenance":
         """Provenance stamped with this package's version and the current UTC time."""
-        from . import __version__
+        from .. import __version__
         date = _datetime.datetime.now(_datetime.timezone.utc).isoformat(timespec="seconds")
         return cls(command=command, version=__version__, date=date, settings=settings)
 
@@ -635,7 +635,7 @@ def write_case(directory: str | Path, case: CrossCheckCase, *,
 def read_case(directory: str | Path, name: str) -> CrossCheckCase:
     """Read case ``name`` from ``directory``; ``_in.csv`` and ``_ref.json`` are optional.
 
-    Raises :class:`~cosim.errors.ConfigError` naming the file and the rule.
+    Raises :class:`~cosim.master.errors.ConfigError` naming the file and the rule.
     """
     paths = case_paths(directory, name)
     reference = read_csv(paths["ref"])

@@ -38,7 +38,7 @@ start values, connections) and how to validate the result
 (``settings["validation"]``).  The generator derives the fmu_src objects from
 those very start values, so the trace and the system that must reproduce it
 cannot disagree.  :func:`case_system_data` turns the settings into input for
-:func:`cosim.system.system_from_dict`.
+:func:`cosim.master.loading.system_from_dict`.
 
 Inputs (``_in.csv``) hold the input signal at every communication point
 ``t_k = t0 + k h``; the value at ``t_k`` is held over ``[t_k, t_k + h]``.  A
@@ -63,7 +63,7 @@ from fmu_src.reference import ReferenceTrajectory
 from fmu_src.rnfc import RNFCController, RNFCParameters
 
 from .crosscheck import CrossCheckCase, ExperimentOptions, Provenance, Trace, write_case
-from .errors import ConfigError
+from ..master.errors import ConfigError
 
 __all__ = [
     "ChirpInput",
@@ -581,7 +581,7 @@ def generate_references(out_dir: str | Path, *, names: Sequence[str] | None = No
 def case_system_data(settings: Mapping[str, Any], fmus: Mapping[str, str | Path], *,
                      parameter_overrides: Mapping[str, Any] | None = None,
                      record: Sequence[str] | None = None) -> dict[str, Any]:
-    """The co-simulation that re-creates a case, as :func:`cosim.system.system_from_dict` data.
+    """The co-simulation that re-creates a case, as :func:`cosim.master.loading.system_from_dict` data.
 
     Parameters
     ----------

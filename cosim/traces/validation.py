@@ -38,7 +38,7 @@ from typing import Mapping, Sequence, Union
 import numpy as np
 
 from .crosscheck import Trace, read_csv
-from .errors import ConfigError
+from ..master.errors import ConfigError
 
 __all__ = [
     "ToleranceMethod",
@@ -591,7 +591,7 @@ def validate_files(result_path: str | Path, reference_path: str | Path, *,
                    prefix: str | None = None) -> ValidationReport:
     """:func:`compare_traces` on two CSV files (see :func:`cosim.crosscheck.read_csv`).
 
-    Raises :class:`~cosim.errors.ConfigError` naming the file for unreadable
+    Raises :class:`~cosim.master.errors.ConfigError` naming the file for unreadable
     files and broken rules.
     """
     result = read_csv(result_path)

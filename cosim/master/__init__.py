@@ -1,0 +1,28 @@
+"""A generic FMI 2.0 co-simulation master on fmpy: description, execution, algorithms, observers, results.
+
+Self-contained: it imports nothing from the rest of :mod:`cosim` nor from ``fmu_src``, so
+another project could vendor this folder.  The pieces follow libcosim's split:
+
+* :mod:`.model_info` - what one FMU offers (its variables and their types);
+* :mod:`.description` - the system: instances, connections, time; its rules;
+* :mod:`.loading` - reading a TOML file into a checked description;
+* :mod:`.execution` - owns the instances and time, steps them through an algorithm;
+* :mod:`.algorithms` - Jacobi and Gauss-Seidel coupling;
+* :mod:`.observers` - read-only watchers: recorder, progress bar;
+* :mod:`.slaves` - an FMU instance (fmpy) or an in-process pythonfmu slave, one interface;
+* :mod:`.results` - the result arrays, CSV and run.json, written atomically;
+* :mod:`.ssp` - SSP 1.0 export;
+* :mod:`.api` - :func:`simulate` and :func:`run_to_directory`;
+* :mod:`.errors` - the error hierarchy.
+"""
+from .api import run_to_directory, simulate
+from .description import Connection, InstanceSpec, SystemDescription
+from .errors import ConfigError, CosimError, FMICallError, SimulationError, UsageError
+from .loading import load_system, system_from_dict
+from .model_info import ModelInfo, VariableInfo, read_model_info
+from .results import SimulationResult
+
+__all__ = ["run_to_directory", "simulate", "Connection", "InstanceSpec", "SystemDescription",
+           "ConfigError", "CosimError", "FMICallError", "SimulationError", "UsageError",
+           "load_system", "system_from_dict", "ModelInfo", "VariableInfo", "read_model_info",
+           "SimulationResult"]
