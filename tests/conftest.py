@@ -1,7 +1,22 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures and the CI guard."""
 from __future__ import annotations
 
+import os
+
 import pytest
+
+#: the values of the environment variable CI that mean "this is a CI run" (case-insensitive)
+CI_VALUES = ("true", "1")
+
+
+def running_in_ci() -> bool:
+    """Whether the tests run under CI: the environment variable CI is ``true`` or ``1``.
+
+    Under CI, a test whose system requirement is missing (valgrind, ecospy's libtbb12) fails
+    instead of skipping, because ``.ci/run`` installs them.  Any other value, ``CI=false``
+    or ``CI=0`` included, and an unset CI mean a local run.
+    """
+    return os.environ.get("CI", "").strip().lower() in CI_VALUES
 
 
 @pytest.fixture(scope="session")

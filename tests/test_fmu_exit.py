@@ -17,6 +17,8 @@ import sys
 
 import pytest
 
+from conftest import running_in_ci
+
 pytestmark = [pytest.mark.fmu, pytest.mark.slow]
 
 HOST = r"""
@@ -46,7 +48,7 @@ if variant == "without-reset":  # pythonfmu 0.7.0 as it ships
 def _valgrind() -> str:
     path = shutil.which("valgrind")
     if path is None:
-        if os.environ.get("CI"):
+        if running_in_ci():
             pytest.fail("valgrind is needed for this test in CI")
         pytest.skip("valgrind not installed")
     return path

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 
 import numpy as np
 import pytest
+
+from conftest import running_in_ci
 
 pytestmark = pytest.mark.fmu
 
@@ -75,7 +76,7 @@ def test_build_command(tmp_path, monkeypatch, built_fmus):
 
 def _import_ecospy():
     """ecospy needs Debian's libtbb12; CI installs it and must not skip this test."""
-    if os.environ.get("CI"):
+    if running_in_ci():
         import ecospy
         return ecospy
     return pytest.importorskip("ecospy", reason="ecospy (and Debian's libtbb12) not available")
@@ -116,3 +117,4 @@ def test_second_importer_ecospy_runs_the_closed_loop(built_fmus):
     np.testing.assert_allclose(np.array(commands), trace.control[1:], rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.array(ise), trace.ise[1:], rtol=0, atol=1e-15)
     assert np.ptp(trace.state[:, 0]) > 1e-3  # the loop moved: the comparison is not vacuous
+
