@@ -116,19 +116,39 @@ def test_closed_loop_cases_use_the_paper_set_up():
     assert rhos == [0.04, 0.08, 0.12]
 
 
-def test_reference_command_regenerates_the_checked_in_trace(tmp_path, capsys):
-    name = "PlantChirp"
+def _generator_marks(name):
+    """The closed loops take some 2.5 s each to regenerate: in the slow set."""
+    return [pytest.mark.slow] if case_definition(name).kind == "closed-loop" else []
+
+
+#: regenerated traces must equal the checked-in ones to this (relative; absolute 1e-15); observed: 0
+REGENERATION_RTOL = 1e-12
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=_generator_marks(n)) for n in CASE_NAMES])
+def test_reference_command_regenerates_the_checked_in_trace(name, tmp_path, capsys):
+    """Every generator runs: ``rnfc-cosim reference`` remakes each case, and it equals the file.
+
+    A regression pin, not an independent check: generator and trace both come from fmu_src.
+    It catches a changed generator (an input applied one step late, a state read one step
+    early) and any change of fmu_src that moves a trace by more than 1e-12.
+    """
     status = cli.main(["reference", "--out", str(tmp_path), "--cases", name])
     assert status == 0
     assert name in capsys.readouterr().out
     fresh, stored = read_case(tmp_path, name), read_case(REFERENCE_DIR, name)
     assert fresh.options == stored.options
-    np.testing.assert_array_equal(fresh.inputs.values, stored.inputs.values)
-    assert fresh.inputs.names == stored.inputs.names
+    method = ToleranceMethod(rtol=REGENERATION_RTOL, atol=1e-15)
     assert fresh.reference.names == stored.reference.names
-    report = compare_traces(fresh.reference, stored.reference,
-                            method=ToleranceMethod(rtol=1e-12, atol=1e-15))
+    report = compare_traces(fresh.reference, stored.reference, method=method)
+    assert report.alignment == "same grid"
     assert report.passed, report.format()
+    assert (fresh.inputs is None) == (stored.inputs is None)
+    if stored.inputs is not None:
+        assert fresh.inputs.names == stored.inputs.names
+        report = compare_traces(fresh.inputs, stored.inputs, method=method)
+        assert report.alignment == "same grid"
+        assert report.passed, report.format()
     fresh_settings = json.loads(json.dumps(dict(fresh.provenance.settings)))
     assert fresh_settings == json.loads(json.dumps(dict(stored.provenance.settings)))
 
