@@ -1,6 +1,8 @@
 """Monolithic closed-loop reference simulations of the RNFC and the pendulum (no FMI).
 
-Two independent paths that the co-simulation is validated against:
+Two paths that the co-simulation is compared with.  Both run the same plant and controller
+code as the FMUs, so they check the co-simulation (exchange, wrapping) and the
+discretisation, not the model equations (tests/test_oracle.py does that):
 
 * :func:`simulate_sampled` couples the plant stepper and the controller in
   process with exactly the sample-and-hold scheme that a co-simulation at

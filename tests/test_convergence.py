@@ -55,8 +55,10 @@ def test_closed_loop_converges_with_order_one(built_fmus, tmp_path):
         q = np.column_stack([result.column("plant.q1"), result.column("plant.q2")])
         errors.append(float(np.max(np.abs(q - continuous.state[:, [0, 2]]))))
     orders = [math.log2(coarse / fine) for coarse, fine in zip(errors, errors[1:])]
-    # loosely first order, and small in absolute terms
+    # loosely first order (observed 0.999 and 0.999: a property of the scheme, not a pin) ...
     assert all(0.8 < p < 1.2 for p in orders), (errors, orders)
+    # ... and small in absolute terms.  A pin: 2e-5 is the observed 7.3e-6 (at h = 0.125 ms)
+    # with room for a factor 2.7, not a value derived from the scheme.
     assert errors[-1] < 2e-5, errors
     # the running integral of e^2 converges too (left rectangle rule: also first order)
     ise_errors = [float(np.max(np.abs(np.array([r.column("controller.ise1")[-1], r.column("controller.ise2")[-1]])

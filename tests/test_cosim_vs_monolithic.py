@@ -1,8 +1,11 @@
 """The co-simulation of our two FMUs against the monolithic sampled simulation of fmu_src.
 
-Both implement the same sample-and-hold exchange independently (cosim's master with
-fmpy and the FMUs; fmu_src.closed_loop in process), so they must agree to rounding
-error: at most 1e-9 on every state and controller output.
+A consistency check of the master and the FMI wrapping, not of the models: the exchange is
+implemented twice, independently (cosim's master with fmpy and the FMUs;
+fmu_src.closed_loop in process), but both run the same fmu_src plant and controller, so a
+wrong model equation would pass.  tests/test_oracle.py is the independent check of the
+models.  They must agree to rounding error: at most 1e-9 on every state and controller
+output (observed: 0).
 """
 from __future__ import annotations
 

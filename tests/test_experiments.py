@@ -187,7 +187,10 @@ def test_paper_summary_numbers_equal_those_recomputed_from_the_traces(paper_run)
 
 @pytest.mark.fmu
 def test_paper_figure_cases_match_the_monolithic_loop(paper_run):
-    """The traces come from the master, and agree with the independent in-process loop."""
+    """The traces come from the master, and agree with fmu_src's in-process loop.
+
+    A consistency check of the master and the wrapping (both run the same fmu_src models).
+    """
     from fmu_src.closed_loop import ClosedLoopSetup, SamplingScheme, simulate_sampled
     from fmu_src.rnfc import RNFCParameters
 

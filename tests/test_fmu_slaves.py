@@ -1,4 +1,11 @@
-"""The built FMUs driven by fmpy's FMU2Slave: equivalence with fmu_src, state, errors, instances."""
+"""The built FMUs driven by fmpy's FMU2Slave: equivalence with fmu_src, state, errors, instances.
+
+The comparisons with fmu_src (``test_plant_matches_fmu_src``, ``test_controller_matches_fmu_src``)
+check the FMI wrapping only (start values, inputs, outputs, time): the FMUs bundle the very
+fmu_src code they are compared with, so they pass with a wrong pendulum coefficient or a
+flipped adaptive law.  tests/test_oracle.py checks the models against an independent
+implementation.
+"""
 from __future__ import annotations
 
 import json
@@ -146,6 +153,7 @@ PLANT_CASES = {
 
 @pytest.mark.parametrize("case", sorted(PLANT_CASES))
 def test_plant_matches_fmu_src(extracted, case):
+    """The wrapping of the plant (a consistency check: the FMU bundles this fmu_src)."""
     start_values, params, settings, x0 = PLANT_CASES[case]
     instance = make(extracted, "PendulumPlant")
     instance.initialize(start_values)
@@ -194,6 +202,7 @@ def controller_outputs(out, model):
 
 @pytest.mark.parametrize("case", sorted(CONTROLLER_CASES))
 def test_controller_matches_fmu_src(extracted, case):
+    """The wrapping of the controller (a consistency check: the FMU bundles this fmu_src)."""
     start_values, params, reference = CONTROLLER_CASES[case]
     instance = make(extracted, "RNFCController")
     instance.initialize(start_values, start_time=0.5)

@@ -109,7 +109,8 @@ def test_second_importer_ecospy_runs_the_closed_loop(built_fmus):
     simulation.free()
 
     # ecos exchanges like our Jacobi scheme: both FMUs step from the values of the last
-    # communication point; the monolithic fmu_src loop with that scheme is independent of it
+    # communication point; the monolithic fmu_src loop implements that exchange independently
+    # of ecos (but runs the same models: this checks the importer, not the equations)
     trace = simulate_sampled(ClosedLoopSetup(controller=RNFCParameters(rho=0.12)),
                              SamplingScheme(step_size=h, stop_time=steps * h, coupling="jacobi"))
     assert trace.completed, trace.message

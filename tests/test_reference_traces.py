@@ -1,7 +1,13 @@
 """The checked-in reference traces (tests/reference) and the FMUs validated against them.
 
+What these checks are: the traces are regression pins made by fmu_src, the code the FMUs
+bundle.  Validating an FMU against a same-discretisation trace is a consistency check of
+the FMI wrapping and the master; only the two ``...Exact`` plant cases (solve_ivp, another
+integrator on the same equations) check the FMU's integration.  The independent check of
+the equations themselves is tests/test_oracle.py.
+
 * the files follow the cross-check layout, stay within 1 MB, carry provenance, and
-  are what ``rnfc-cosim reference`` regenerates;
+  are what ``rnfc-cosim reference`` regenerates (every case, to 1e-12);
 * the closed-loop cases are set up as experiments/paper.toml;
 * every case re-simulated with freshly built FMUs through the master passes its
   validation (same discretisation: rtol 1e-6, atol 1e-9; plant against solve_ivp:

@@ -375,16 +375,22 @@ def _closed_loop_ise(controller, *, stop_time=10.0, h=1e-3):
 
 @pytest.mark.slow
 def test_each_adaptive_law_has_the_sign_that_lowers_the_tracking_error():
-    """With the paper's gains the robust term hides the laws (NOTES.md sec. 2: a badly
-    conditioned basis); a narrow basis and large gains make each law's sign visible in
-    closed loop, independently of how the laws are written in the code."""
+    """With the paper's gains the robust term hides the laws (a badly conditioned basis, see
+    the model document); a narrow basis and large gains make each law's sign visible in
+    closed loop, by performance rather than by retyping the formulas.
+
+    The factors 0.97 and 0.99 are pins taken from observed output, not bounds derived from
+    the theory.  Observed ise ratios: adapted / frozen 0.936; adapted / flipped 0.951
+    (theta, 27), 0.958 (phi, 26) and 0.975 (w, 28), so the w law has about 1.5 % headroom.
+    tests/test_oracle.py checks the laws themselves against an independent implementation.
+    """
     sharp = dict(rho=0.12, mf_width=0.15, alpha=200.0, beta=200.0, gamma=1.0)
     adapted = _closed_loop_ise(RNFCController(RNFCParameters(**sharp)))
     frozen = _closed_loop_ise(RNFCController(RNFCParameters(**sharp, adaptation=False)))
-    assert adapted < 0.97 * frozen, (adapted, frozen)
+    assert adapted < 0.97 * frozen, (adapted, frozen)  # pin: observed 0.936
     for law in _OneLawFlipped.rows:
         flipped = _closed_loop_ise(_OneLawFlipped(RNFCParameters(**sharp), law=law))
-        assert adapted < 0.99 * flipped, (law, adapted, flipped)
+        assert adapted < 0.99 * flipped, (law, adapted, flipped)  # pin: observed 0.951-0.975
 
 
 def test_finite_inputs_whose_sum_overflows_are_not_called_non_finite():
