@@ -22,7 +22,9 @@ on u2, whose magnitude reaches 178 N) and 5e-14 (projection case).
 """
 from __future__ import annotations
 
+import ast
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -74,6 +76,21 @@ def _assert_agree(columns: dict, reference: dict):
 
 
 # ------------------------------------------------------------------------ building blocks
+
+def test_the_oracle_imports_only_the_standard_library():
+    """No shared code with fmu_src, and no numpy/scipy whose routines fmu_src also uses."""
+    allowed = {"__future__", "math", "dataclasses"}
+    for path in sorted((Path(__file__).parent / "oracle").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                modules = ["." if node.level else node.module]
+            else:
+                continue
+            for module in modules:
+                assert module == "." or module.split(".")[0] in allowed, (path.name, module)
+
 
 def test_the_oracles_basis_is_the_kronecker_basis():
     rng = np.random.default_rng(13)
