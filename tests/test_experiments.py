@@ -99,6 +99,11 @@ def test_settings_validation_names_the_option():
     assert "stop-time" in text and "settle-time" in text and "jobs" in text
     assert validate_step_study_settings(StepStudySettings()) == []
     assert any("steps" in p for p in validate_step_study_settings(StepStudySettings(steps=(7e-4,), stop_time=1.0)))
+    problems = validate_step_study_settings(StepStudySettings(couplings=("jacobi", "euler")))
+    assert problems == ["coupling: 'euler' is not one of jacobi, gauss-seidel"]
+    assert validate_step_study_settings(StepStudySettings(couplings=())) != []
+    assert validate_step_study_settings(StepStudySettings(couplings=("jacobi", "jacobi"))) == [
+        "coupling: each coupling once"]
 
 
 def test_paper_cases_cover_rho_extra_and_ablation():
@@ -120,6 +125,7 @@ def test_paper_cases_cover_rho_extra_and_ablation():
     ["step-study", "--steps", "0.7", "--stop-time", "1"],
     ["step-study", "--rel-tol", "2"],
     ["step-study", "--rho", "-1"],
+    ["step-study", "--coupling", "euler"],
 ])
 def test_bad_options_exit_2_before_anything_runs(argv, tmp_path):
     out = tmp_path / "out"
@@ -226,21 +232,28 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
     fmu_dir = Path(built_fmus["PendulumPlant"]).parent
     out = tmp_path / "steps"
     status = _exit_status(["step-study", "--out", str(out), "--fmu-dir", str(fmu_dir), "--rho", "0.12",
-                           "--steps", "4", "20", "--stop-time", "1", "--settle-time", "0.5", "--jobs", "2"])
+                           "--steps", "2", "4", "20", "--stop-time", "1", "--settle-time", "0.5", "--jobs", "2"])
     assert status == 0
     _png_size(out / "step_study.png")
     assert "## Largest stable communication step" in (out / "step_study.md").read_text()
     columns, limits = _read_csv(out / "limits.csv")
-    assert columns[:3] == ["rho", "largest_stable_ms", "smallest_unstable_ms"]
-    (limit,) = limits
-    stable, unstable = float(limit["largest_stable_ms"]), float(limit["smallest_unstable_ms"])
-    assert 4.0 <= stable < unstable <= 20.0
-    assert (unstable - stable) / stable <= 0.02 or round(1000 / stable) - round(1000 / unstable) == 1
-    assert 6.0 < stable < 12.0  # NOTES.md sec. 3: about 9 ms at rho = 0.12
-    assert limit["confirmed_by_master"] == "True"
-    assert float(limit["ise_agreement_master_vs_monolithic"]) < 1e-9
+    assert columns[:4] == ["coupling", "rho", "largest_stable_ms", "smallest_unstable_ms"]
+    by_coupling = {limit["coupling"]: limit for limit in limits}
+    assert sorted(by_coupling) == ["gauss-seidel", "jacobi"]
+    found = {}
+    for coupling, limit in by_coupling.items():
+        stable, unstable = float(limit["largest_stable_ms"]), float(limit["smallest_unstable_ms"])
+        assert 2.0 <= stable < unstable <= 20.0, limit
+        assert (unstable - stable) / stable <= 0.02 or round(1000 / stable) - round(1000 / unstable) == 1
+        assert limit["confirmed_by_master"] == "True", limit
+        assert float(limit["ise_agreement_master_vs_monolithic"]) < 1e-9
+        found[coupling] = stable
+    assert 6.0 < found["gauss-seidel"] < 12.0  # the model document: about 9 ms at rho = 0.12
+    # Jacobi's extra step of delay: the limit is about half the ideal loop's (4-5 ms in 20 s runs)
+    assert 0.3 < found["jacobi"] / found["gauss-seidel"] < 0.7, found
     _, points = _read_csv(out / "step_study.csv")
-    paths = {(p["path"], p["role"]) for p in points}
-    assert ("master", "grid") in paths and ("master", "confirmation") in paths
-    assert ("monolithic sampled loop", "bisection") in paths
+    paths = {(p["coupling"], p["path"], p["role"]) for p in points}
+    for coupling in ("gauss-seidel", "jacobi"):
+        assert (coupling, "master", "grid") in paths and (coupling, "master", "confirmation") in paths
+        assert (coupling, "monolithic sampled loop", "bisection") in paths
     assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)

@@ -28,6 +28,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_location_arguments(parser, defaults)
     parser.add_argument("--rho", type=positive_float, nargs="+", default=list(defaults.rhos), metavar="RHO",
                         help="attenuation levels (default: 0.04 0.08 0.12)")
+    parser.add_argument("--coupling", nargs="+", choices=("gauss-seidel", "jacobi"),
+                        default=list(defaults.couplings), metavar="COUPLING",
+                        help="couplings to study: gauss-seidel (the configured order) and/or jacobi "
+                             "(default: " + " ".join(defaults.couplings) + ")")
     parser.add_argument("--steps", type=_milliseconds, nargs="+", default=list(defaults.steps), metavar="MS",
                         help="grid of communication steps in ms, run through the master "
                              "(default: " + " ".join(f"{s * 1e3:g}" for s in defaults.steps) + ")")
@@ -48,7 +52,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _command(settings) -> list[str]:
     words = location_words("step-study", settings)
-    words += ["--rho", *(f"{rho:g}" for rho in settings.rhos),
+    words += ["--rho", *(f"{rho:g}" for rho in settings.rhos), "--coupling", *settings.couplings,
               "--steps", *(f"{step * 1e3:g}" for step in settings.steps),
               "--stop-time", f"{settings.stop_time:g}", "--settle-time", f"{settings.settle_time:g}",
               "--error-limit", f"{settings.error_limit:g}", "--rel-tol", f"{settings.rel_tol:g}"]
@@ -61,7 +65,8 @@ def main(args: argparse.Namespace) -> int:
     from ..experiments.step_study import StepStudySettings, check_step_study_settings, run_step_study
 
     settings = StepStudySettings(
-        out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, rhos=tuple(args.rho), steps=tuple(args.steps),
+        out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, rhos=tuple(args.rho), couplings=tuple(args.coupling),
+        steps=tuple(args.steps),
         stop_time=args.stop_time, settle_time=args.settle_time, error_limit=args.error_limit,
         bisect=not args.no_bisect, rel_tol=args.rel_tol, jobs=args.jobs)
     check_step_study_settings(settings)  # UsageError -> exit 2 (cosim.cli)

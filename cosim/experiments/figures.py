@@ -102,39 +102,46 @@ def ise_figure(runs: Sequence, *, path: Path) -> Path:
     return _save(fig, path)
 
 
+_COUPLING_STYLES = {"gauss-seidel": ("-", "o", ":"), "jacobi": ("--", "^", "-.")}
+
+
 def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
-    """Tracking error against the communication step, per rho, with the stability limits.
+    """Tracking error against the communication step, per rho and coupling, with the stability limits.
 
     Parameters
     ----------
     rows : sequence of StepPoint
-        Runs (``rho``, ``step_size``, ``path``, ``stable``, ``joints``); the stable ones are drawn,
-        master runs joined by lines, monolithic bisection runs as open squares.
+        Runs (``rho``, ``step_size``, ``coupling``, ``path``, ``stable``, ``joints``); the stable
+        ones are drawn, master runs joined by lines (solid: Gauss-Seidel, dashed: Jacobi),
+        monolithic bisection runs as open markers.
     limits : dict
-        ``{rho: StabilityLimit}``; a vertical line at each largest stable step.
+        ``{(coupling, rho): StabilityLimit}``; a vertical line at each largest stable step.
     path : Path
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.6), layout="constrained")
-    rhos = sorted({row.rho for row in rows} | set(limits))
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.8), layout="constrained", sharey=True)
+    rhos = sorted({row.rho for row in rows} | {rho for _, rho in limits})
+    couplings = [c for c in _COUPLING_STYLES if any(row.coupling == c for row in rows)]
     for k, rho in enumerate(rhos):
         colour = _COLOURS[k % len(_COLOURS)]
-        points = sorted((row for row in rows if row.rho == rho and row.stable), key=lambda row: row.step_size)
-        master = [row for row in points if row.path == "master"]
-        monolithic = [row for row in points if row.path != "master"]
-        for j, ax in zip((1, 2), axes):
-            ax.plot([row.step_size * 1e3 for row in master],
-                    [row.joints[j - 1].max_abs_error_after_settle for row in master],
-                    marker="o", color=colour, label=f"rho = {rho:g} (master)")
-            ax.plot([], [], color="grey", linestyle=":", label="largest stable h" if k == 0 else None)
-            if monolithic:
-                ax.plot([row.step_size * 1e3 for row in monolithic],
-                        [row.joints[j - 1].max_abs_error_after_settle for row in monolithic],
-                        marker="s", markerfacecolor="none", linestyle="none", color=colour,
-                        label="bisection (monolithic loop)" if k == 0 else None)
-            limit = limits.get(rho)
-            if limit is not None and limit.largest_stable is not None:
-                ax.axvline(limit.largest_stable * 1e3, color=colour, linestyle=":", linewidth=1.2)
+        for coupling in couplings:
+            line, marker, limit_line = _COUPLING_STYLES[coupling]
+            points = sorted((row for row in rows if row.rho == rho and row.coupling == coupling and row.stable),
+                            key=lambda row: row.step_size)
+            master = [row for row in points if row.path == "master"]
+            monolithic = [row for row in points if row.path != "master"]
+            for j, ax in zip((1, 2), axes):
+                ax.plot([row.step_size * 1e3 for row in master],
+                        [row.joints[j - 1].max_abs_error_after_settle for row in master],
+                        marker=marker, linestyle=line, color=colour)
+                if monolithic:
+                    ax.plot([row.step_size * 1e3 for row in monolithic],
+                            [row.joints[j - 1].max_abs_error_after_settle for row in monolithic],
+                            marker=marker, markerfacecolor="none", linestyle="none", color=colour)
+                limit = limits.get((coupling, rho))
+                if limit is not None and limit.largest_stable is not None:
+                    ax.axvline(limit.largest_stable * 1e3, color=colour, linestyle=limit_line, linewidth=1.2)
+    from matplotlib.lines import Line2D
     from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
     for j, ax in zip((1, 2), axes):
@@ -144,10 +151,18 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
         ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("communication step h (ms)")
-        ax.set_ylabel(f"max $|e_{j}|$ after the settle time (rad)")
         ax.set_title(f"joint {j}", fontsize=10)
         ax.grid(True, which="both", alpha=0.4)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8)
+    axes[0].set_ylabel("max $|e_j|$ after the settle time (rad)")
+    handles = [Line2D([], [], color=_COLOURS[k % len(_COLOURS)], linestyle="-", label=f"ρ = {rho:g}")
+               for k, rho in enumerate(rhos)]
+    names = {"gauss-seidel": "Gauss-Seidel", "jacobi": "Jacobi"}
+    for coupling in couplings:
+        line, marker, limit_line = _COUPLING_STYLES[coupling]
+        handles.append(Line2D([], [], color="grey", linestyle=line, marker=marker, label=f"{names[coupling]} (master)"))
+        handles.append(Line2D([], [], color="grey", linestyle=limit_line, label=f"largest stable h, {names[coupling]}"))
+    handles.append(Line2D([], [], color="grey", marker="o", markerfacecolor="none", linestyle="none",
+                          label="bisection (monolithic loop)"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8)
     fig.suptitle("Tracking error against the communication step (unstable steps not drawn)", fontsize=11)
     return _save(fig, path)

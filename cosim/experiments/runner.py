@@ -47,6 +47,8 @@ class Case:
         Start values as ``("instance.variable", value)`` pairs.
     step_size : float or None
         Communication step h (s) for this case; None keeps the system's.
+    algorithm : {"jacobi", "gauss-seidel"} or None
+        Coupling for this case; None keeps the system's.
     """
 
     name: str
@@ -54,6 +56,7 @@ class Case:
     group: str
     parameters: tuple[tuple[str, Any], ...] = ()
     step_size: float | None = None
+    algorithm: str | None = None
 
     def parameter(self, qualified_name: str, default: Any = None) -> Any:
         """The value this case sets for `qualified_name`, or `default`."""
@@ -182,6 +185,8 @@ def paper_system(fmu_paths: dict[str, Path], *, config: str | Path | None = None
 def _case_system(system: SystemDescription, case: Case) -> SystemDescription:
     if case.step_size is not None:  # recorded at every step of its own size
         system = system.replace(step_size=float(case.step_size), output_interval=None)
+    if case.algorithm is not None:
+        system = system.replace(algorithm=case.algorithm)
     return system.with_parameters(dict(case.parameters), key=f"case {case.name}")
 
 

@@ -5,7 +5,10 @@ communication step h it makes the sampled loop unstable beyond roughly 1 ms at
 rho = 0.04 (NOTES.md section 3).  For each rho the study
 
 1. co-simulates the paper's set-up **through the master** at every step of a grid
-   (default 0.5 to 16 ms, all dividing 20 s) and records the error numbers of the summary;
+   (default 0.25 to 16 ms, all dividing 20 s) and records the error numbers of the summary,
+   once per coupling: the configured one (Gauss-Seidel, controller then plant: the ideal
+   sampled-data loop) and Jacobi, the exchange most other importers use (libcosim, ecos,
+   fmpy.ssp), in which the plant gets each command one step later;
 2. brackets the largest stable step between the largest stable and the smallest
    unstable grid step and **bisects** it with the monolithic sampled loop
    :func:`fmu_src.closed_loop.simulate_sampled` (same sample-and-hold exchange, same
@@ -17,6 +20,9 @@ rho = 0.04 (NOTES.md section 3).  For each rho the study
 A run counts as *stable* when it reaches the stop time (the plant FMU discards a step
 beyond its divergence limit of pi/2 rad; the monolithic loop stops at the same limit)
 and ``max |e|`` after the settle time stays below ``error_limit``.
+
+Every step point and every limit carries its ``coupling``; the limits are keyed by
+``(coupling, rho)``.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ from typing import Sequence
 import numpy as np
 
 from .. import __version__
+from ..master.description import ALGORITHMS
 from ..master.errors import UsageError
 from ..master.results import atomic_write_bytes
 from .metrics import JointMetrics, joint_metrics
@@ -45,8 +52,12 @@ __all__ = ["StepStudySettings", "StepPoint", "StabilityLimit", "StepStudyResult"
 
 _log = logging.getLogger(__name__)
 
-#: NOTES.md section 3: approximate largest stable step (s) per rho
+#: the model document's estimate of the largest stable step (s) per rho, for the ideal
+#: sampled loop (Gauss-Seidel, controller first); Jacobi adds one step of delay
 EXPECTED_LIMITS = {0.04: 1e-3, 0.08: 4e-3, 0.12: 9e-3}
+
+#: the coupling whose limits EXPECTED_LIMITS estimates
+IDEAL_COUPLING = "gauss-seidel"
 
 MASTER = "master"
 MONOLITHIC = "monolithic sampled loop"
@@ -63,6 +74,8 @@ class StepStudySettings:
     config : Path or None
         System description; None: the project's ``paper.toml``.
     rhos : tuple of float
+    couplings : tuple of {"gauss-seidel", "jacobi"}
+        The couplings studied; "gauss-seidel" keeps the configuration's order.
     steps : tuple of float
         The grid of communication steps (s) run through the master; each a whole
         fraction of the stop time.
@@ -85,7 +98,9 @@ class StepStudySettings:
     fmu_dir: Path = Path("build/fmus")
     config: Path | None = None
     rhos: tuple[float, ...] = (0.04, 0.08, 0.12)
-    steps: tuple[float, ...] = (5e-4, 8e-4, 1e-3, 1.25e-3, 2e-3, 2.5e-3, 4e-3, 5e-3, 8e-3, 1e-2, 1.6e-2)
+    couplings: tuple[str, ...] = ("gauss-seidel", "jacobi")
+    steps: tuple[float, ...] = (2.5e-4, 4e-4, 5e-4, 8e-4, 1e-3, 1.25e-3, 2e-3, 2.5e-3, 4e-3, 5e-3, 8e-3, 1e-2,
+                                1.6e-2)
     stop_time: float = 20.0
     settle_time: float = 5.0
     error_limit: float = 0.5
@@ -103,6 +118,13 @@ def validate_step_study_settings(settings: StepStudySettings) -> list[str]:
         problems.append("rho: give at least one attenuation level")
     for rho in settings.rhos:
         positive("rho", rho)
+    if not settings.couplings:
+        problems.append("coupling: give at least one of " + ", ".join(ALGORITHMS))
+    for coupling in settings.couplings:
+        if coupling not in ALGORITHMS:
+            problems.append(f"coupling: {coupling!r} is not one of " + ", ".join(ALGORITHMS))
+    if len(set(settings.couplings)) != len(settings.couplings):
+        problems.append("coupling: each coupling once")
     if not settings.steps:
         problems.append("steps: give at least one communication step")
     if positive("stop-time", settings.stop_time):
@@ -134,6 +156,7 @@ class StepPoint:
     ----------
     rho, step_size : float
         Attenuation level and communication step (s).
+    coupling : {"gauss-seidel", "jacobi"}
     path : str
         ``"master"`` (the two FMUs co-simulated) or ``"monolithic sampled loop"``.
     role : str
@@ -154,6 +177,7 @@ class StepPoint:
 
     rho: float
     step_size: float
+    coupling: str
     path: str
     role: str
     completed: bool
@@ -166,11 +190,12 @@ class StepPoint:
 
 @dataclass(frozen=True)
 class StabilityLimit:
-    """The largest stable step found for one rho.
+    """The largest stable step found for one rho and coupling.
 
     Attributes
     ----------
     rho : float
+    coupling : {"gauss-seidel", "jacobi"}
     largest_stable, smallest_unstable : float or None
         The final bracket (s); None when no stable / no unstable step was seen.
     path : str
@@ -181,11 +206,12 @@ class StabilityLimit:
         Largest relative difference of the final ISE between the master and the
         monolithic loop at the stable end of the bracket.
     expected : float or None
-        NOTES.md's estimate (s).
+        The model document's estimate (s), for the ideal coupling only.
     note : str
     """
 
     rho: float
+    coupling: str
     largest_stable: float | None
     smallest_unstable: float | None
     path: str
@@ -214,12 +240,14 @@ def _stability(completed: bool, joints: Sequence[JointMetrics], *, error_limit: 
 
 
 def _master_point(run, *, rho: float, step: float, role: str, settings: StepStudySettings) -> StepPoint:
+    coupling = run.case.algorithm
     joints = tuple(joint_metrics(run.data, joint=j, controller_step=step, settle_time=settings.settle_time)
                    for j in (1, 2))
     stable, reason = _stability(run.completed, joints, error_limit=settings.error_limit,
                                 reason=run.error.splitlines()[0] if run.error else "")
     last = float(run.data["time"][-1]) if len(run.data) else float("nan")
-    return StepPoint(rho=rho, step_size=step, path=MASTER, role=role, completed=run.completed, stable=stable,
+    return StepPoint(rho=rho, step_size=step, coupling=coupling, path=MASTER, role=role, completed=run.completed,
+                     stable=stable,
                      reason=reason, joints=joints, last_time=last, wall_time=run.wall_time)
 
 
@@ -268,12 +296,15 @@ def _monolithic_point(setup, *, rho: float, n_steps: int, settings: StepStudySet
     joints = tuple(joint_metrics(data, joint=j, controller_step=step, settle_time=settings.settle_time)
                    for j in (1, 2))
     stable, reason = _stability(trace.completed, joints, error_limit=settings.error_limit, reason=trace.message)
-    return StepPoint(rho=rho, step_size=step, path=MONOLITHIC, role="bisection", completed=trace.completed,
+    return StepPoint(rho=rho, step_size=step, coupling=coupling, path=MONOLITHIC, role="bisection",
+                     completed=trace.completed,
                      stable=stable, reason=reason, joints=joints,
                      last_time=float(trace.time[-1]) if trace.time.size else float("nan"), wall_time=wall)
 
 
-def _expected(rho: float) -> float | None:
+def _expected(rho: float, coupling: str) -> float | None:
+    if coupling != IDEAL_COUPLING:
+        return None
     for key, value in EXPECTED_LIMITS.items():
         if math.isclose(key, rho, rel_tol=1e-9):
             return value
@@ -309,59 +340,63 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
 
     fmu_paths = ensure_fmus(settings.fmu_dir)
     system = paper_system(fmu_paths, config=settings.config, stop_time=settings.stop_time)
-    coupling = system.algorithm
     order = tuple(system.resolved_order())
-    grid_cases = [Case(name=f"rho_{rho:g}_h_{step * 1e3:g}ms", label=f"rho = {rho:g}, h = {step * 1e3:g} ms",
-                       group="grid", parameters=(("controller.rho", float(rho)),), step_size=float(step))
-                  for rho in settings.rhos for step in sorted(settings.steps)]
+    grid_cases = [Case(name=f"{coupling}_rho_{rho:g}_h_{step * 1e3:g}ms",
+                       label=f"{coupling}, rho = {rho:g}, h = {step * 1e3:g} ms", group="grid",
+                       parameters=(("controller.rho", float(rho)),), step_size=float(step), algorithm=coupling)
+                  for coupling in settings.couplings for rho in settings.rhos for step in sorted(settings.steps)]
     runs = run_cases(system, grid_cases, jobs=settings.jobs, progress=progress, description="step grid")
     points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size, role="grid",
                             settings=settings) for run in runs]
 
-    limits: dict[float, StabilityLimit] = {}
+    limits: dict[tuple[str, float], StabilityLimit] = {}
     confirmations = []
-    bisected: dict[float, tuple] = {}  # rho -> (n_stable, n_unstable, setup, refined points, note)
-    for rho in settings.rhos:
-        grid = [p for p in points if p.rho == rho]
-        stable, unstable, note = _bracket(grid)
-        if not settings.bisect or stable is None or unstable is None:
-            if stable is None:
-                note = (note + "; " if note else "") + "no stable step on the grid"
-            if unstable is None:
-                note = (note + "; " if note else "") + "no unstable step on the grid: the limit is larger"
-            limits[rho] = StabilityLimit(rho, stable, unstable, MASTER, None, None, _expected(rho), note)
-            continue
-        setup = _monolithic_setup(system, rho)
-        n_stable = round(settings.stop_time / stable)
-        n_unstable = round(settings.stop_time / unstable)
-        refined = []
-        while n_stable - n_unstable > 1:
-            h_stable, h_unstable = settings.stop_time / n_stable, settings.stop_time / n_unstable
-            if (h_unstable - h_stable) / h_stable <= settings.rel_tol:
-                break
-            middle = (n_stable + n_unstable) // 2
-            point = _monolithic_point(setup, rho=rho, n_steps=middle, settings=settings, coupling=coupling,
-                                      order=order)
-            refined.append(point)
-            if point.stable:
-                n_stable = middle
-            else:
-                n_unstable = middle
-        points.extend(refined)
-        bisected[rho] = (n_stable, n_unstable, setup, refined, note)
-        for n, kind in ((n_stable, "stable"), (n_unstable, "unstable")):
-            confirmations.append(Case(name=f"rho_{rho:g}_confirm_{kind}", label=f"rho = {rho:g} ({kind} end)",
-                                      group="confirmation", parameters=(("controller.rho", float(rho)),),
-                                      step_size=settings.stop_time / n))
+    bisected: dict[tuple[str, float], tuple] = {}  # (coupling, rho) -> (n_stable, n_unstable, setup, refined, note)
+    for coupling in settings.couplings:
+        for rho in settings.rhos:
+            grid = [p for p in points if p.rho == rho and p.coupling == coupling]
+            stable, unstable, note = _bracket(grid)
+            if not settings.bisect or stable is None or unstable is None:
+                if stable is None:
+                    note = (note + "; " if note else "") + "no stable step on the grid"
+                if unstable is None:
+                    note = (note + "; " if note else "") + "no unstable step on the grid: the limit is larger"
+                limits[coupling, rho] = StabilityLimit(
+                    rho=rho, coupling=coupling, largest_stable=stable, smallest_unstable=unstable, path=MASTER,
+                    confirmed=None, agreement=None, expected=_expected(rho, coupling), note=note)
+                continue
+            setup = _monolithic_setup(system, rho)
+            n_stable = round(settings.stop_time / stable)
+            n_unstable = round(settings.stop_time / unstable)
+            refined = []
+            while n_stable - n_unstable > 1:
+                h_stable, h_unstable = settings.stop_time / n_stable, settings.stop_time / n_unstable
+                if (h_unstable - h_stable) / h_stable <= settings.rel_tol:
+                    break
+                middle = (n_stable + n_unstable) // 2
+                point = _monolithic_point(setup, rho=rho, n_steps=middle, settings=settings, coupling=coupling,
+                                          order=order)
+                refined.append(point)
+                if point.stable:
+                    n_stable = middle
+                else:
+                    n_unstable = middle
+            points.extend(refined)
+            bisected[coupling, rho] = (n_stable, n_unstable, setup, refined, note)
+            for n, kind in ((n_stable, "stable"), (n_unstable, "unstable")):
+                confirmations.append(Case(name=f"{coupling}_rho_{rho:g}_confirm_{kind}",
+                                          label=f"{coupling}, rho = {rho:g} ({kind} end)", group="confirmation",
+                                          parameters=(("controller.rho", float(rho)),),
+                                          step_size=settings.stop_time / n, algorithm=coupling))
     if confirmations:
         confirm_runs = run_cases(system, confirmations, jobs=settings.jobs, progress=progress,
                                  description="confirmation")
         confirm_points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size,
                                         role="confirmation", settings=settings) for run in confirm_runs]
         points.extend(confirm_points)
-        for rho, (n_stable, n_unstable, setup, refined, note) in bisected.items():
+        for (coupling, rho), (n_stable, n_unstable, setup, refined, note) in bisected.items():
             h_stable, h_unstable = settings.stop_time / n_stable, settings.stop_time / n_unstable
-            master = {p.step_size: p for p in confirm_points if p.rho == rho}
+            master = {p.step_size: p for p in confirm_points if p.rho == rho and p.coupling == coupling}
             confirmed = master[h_stable].stable and not master[h_unstable].stable
             mono = next((p for p in refined if math.isclose(p.step_size, h_stable)), None)
             if mono is None:  # the stable end is a grid step: its master run is the grid run
@@ -369,16 +404,17 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
                                          order=order)
                 points.append(mono)
             agreement = max(abs(a.ise - b.ise) / abs(b.ise) for a, b in zip(mono.joints, master[h_stable].joints))
-            limits[rho] = StabilityLimit(rho, h_stable, h_unstable, MONOLITHIC, confirmed, agreement,
-                                         _expected(rho), note)
+            limits[coupling, rho] = StabilityLimit(
+                rho=rho, coupling=coupling, largest_stable=h_stable, smallest_unstable=h_unstable, path=MONOLITHIC,
+                confirmed=confirmed, agreement=agreement, expected=_expected(rho, coupling), note=note)
 
     files = {}
     files["plot"] = figures.step_study_figure(points, limits, path=out / "step_study.png")
     files["points_csv"] = _write_points_csv(out / "step_study.csv", points)
     files["limits_csv"] = _write_limits_csv(out / "limits.csv", limits)
     wall_time = time.perf_counter() - started
-    files["table_md"] = _write_md(out / "step_study.md", points, limits, settings=settings, coupling=coupling,
-                                  order=order, wall_time=wall_time, command=command)
+    files["table_md"] = _write_md(out / "step_study.md", points, limits, settings=settings, order=order,
+                                  wall_time=wall_time, command=command)
     completed = True  # unstable runs are findings here, not failures
     wall_time = time.perf_counter() - started
     _write_json(out / "manifest.json", {
@@ -392,10 +428,10 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
 
 # ----------------------------------------------------------------------------- files
 
-POINT_COLUMNS = ("rho", "step_size_ms", "path", "role", "completed", "stable", "reason", "last_time",
+POINT_COLUMNS = ("coupling", "rho", "step_size_ms", "path", "role", "completed", "stable", "reason", "last_time",
                  "ise1", "ise2", "max_abs_e1_after_settle", "max_abs_e2_after_settle", "rms_e1", "rms_e2",
                  "peak_abs_u1", "peak_abs_u2", "wall_time_s")
-LIMIT_COLUMNS = ("rho", "largest_stable_ms", "smallest_unstable_ms", "decided_by", "confirmed_by_master",
+LIMIT_COLUMNS = ("coupling", "rho", "largest_stable_ms", "smallest_unstable_ms", "decided_by", "confirmed_by_master",
                  "ise_agreement_master_vs_monolithic", "notes_md_estimate_ms", "note")
 
 
@@ -410,13 +446,13 @@ def _csv(columns, rows) -> bytes:
 
 def _point_row(p: StepPoint) -> tuple:
     j1, j2 = p.joints
-    return (p.rho, p.step_size * 1e3, p.path, p.role, p.completed, p.stable, p.reason, p.last_time, j1.ise, j2.ise,
+    return (p.coupling, p.rho, p.step_size * 1e3, p.path, p.role, p.completed, p.stable, p.reason, p.last_time, j1.ise, j2.ise,
             j1.max_abs_error_after_settle, j2.max_abs_error_after_settle, j1.rms_error, j2.rms_error,
             j1.peak_abs_u, j2.peak_abs_u, p.wall_time)
 
 
 def _ordered(points):
-    return sorted(points, key=lambda p: (p.rho, p.step_size, p.path))
+    return sorted(points, key=lambda p: (p.coupling, p.rho, p.step_size, p.path))
 
 
 def _write_points_csv(path: Path, points) -> Path:
@@ -429,12 +465,12 @@ def _ms(value):
 
 
 def _limit_row(limit: StabilityLimit) -> tuple:
-    return (limit.rho, _ms(limit.largest_stable), _ms(limit.smallest_unstable), limit.path, limit.confirmed,
+    return (limit.coupling, limit.rho, _ms(limit.largest_stable), _ms(limit.smallest_unstable), limit.path, limit.confirmed,
             limit.agreement, _ms(limit.expected), limit.note)
 
 
 def _write_limits_csv(path: Path, limits) -> Path:
-    atomic_write_bytes(path, _csv(LIMIT_COLUMNS, [_limit_row(limits[rho]) for rho in sorted(limits)]))
+    atomic_write_bytes(path, _csv(LIMIT_COLUMNS, [_limit_row(limits[key]) for key in sorted(limits)]))
     return path
 
 
@@ -444,50 +480,64 @@ def _g(value, digits=4) -> str:
     return f"{value:.{digits}g}"
 
 
-def _write_md(path: Path, points, limits, *, settings, coupling, order, wall_time, command) -> Path:
+def _coupling_words(coupling: str, order) -> str:
+    if coupling == "gauss-seidel":
+        return f"Gauss-Seidel ({', '.join(order)})"
+    return "Jacobi"
+
+
+def _write_md(path: Path, points, limits, *, settings, order, wall_time, command) -> Path:
+    couplings = ", ".join(_coupling_words(c, order) for c in settings.couplings)
     lines = ["# Communication-step study", "",
              f"Command: `{' '.join(command) if command else 'rnfc-cosim step-study'}`", "",
-             f"The paper's set-up ({coupling}, order {', '.join(order)}), {settings.stop_time:g} s per run, "
+             f"The paper's set-up, couplings {couplings}, {settings.stop_time:g} s per run, "
              f"settle time {settings.settle_time:g} s; stable = reaches the stop time (plant divergence limit "
              f"pi/2 rad) with max |e| after the settle time below {settings.error_limit:g} rad. Whole study "
              f"{wall_time:.1f} s.", "",
              "## Largest stable communication step", "",
-             "| rho | largest stable h (ms) | smallest unstable h (ms) | decided by | confirmed by the master "
-             "| ISE agreement master vs monolithic | NOTES.md estimate (ms) | note |",
-             "|---:|---:|---:|---|---|---:|---:|---|"]
-    for rho in sorted(limits):
-        limit = limits[rho]
+             "| coupling | rho | largest stable h (ms) | smallest unstable h (ms) | decided by | confirmed by the master "
+             "| ISE agreement master vs monolithic | model document estimate (ms) | note |",
+             "|---|---:|---:|---:|---|---|---:|---:|---|"]
+    for key in sorted(limits):
+        limit = limits[key]
         confirmed = {None: "not checked", True: "yes", False: "NO"}[limit.confirmed]
-        lines.append(f"| {rho:g} | {_g(_ms(limit.largest_stable))} | {_g(_ms(limit.smallest_unstable))} "
-                     f"| {limit.path} | {confirmed} | {_g(limit.agreement, 2)} | {_g(_ms(limit.expected))} "
-                     f"| {limit.note} |")
+        lines.append(f"| {_coupling_words(limit.coupling, order)} | {limit.rho:g} | {_g(_ms(limit.largest_stable))} "
+                     f"| {_g(_ms(limit.smallest_unstable))} | {limit.path} | {confirmed} | {_g(limit.agreement, 2)} "
+                     f"| {_g(_ms(limit.expected))} | {limit.note} |")
     lines += ["", "The bisection runs the monolithic sampled loop `fmu_src.closed_loop.simulate_sampled`, which "
               "uses the same exchange, plant stepper and controller code as the FMUs; the 'agreement' column is "
-              "the largest relative difference of the final ISE between it and the master at the stable end.", "",
+              "the largest relative difference of the final ISE between it and the master at the stable end. "
+              "Under Jacobi both FMUs step from the values of the last communication point, so the plant gets "
+              "each command one step later than under Gauss-Seidel (controller first).", "",
               "## How the error grows with h (stable runs of both paths)", ""]
-    for rho in settings.rhos:
-        stable = sorted((p for p in points if p.rho == rho and p.stable), key=lambda p: p.step_size)
-        if len(stable) >= 2:
-            first, last = stable[0], stable[-1]
-            growth = [100 * (b.max_abs_error_after_settle / a.max_abs_error_after_settle - 1)
-                      for a, b in zip(first.joints, last.joints)]
-            ise_growth = [100 * (b.ise / a.ise - 1) for a, b in zip(first.joints, last.joints)]
-            lines.append(f"- rho = {rho:g}: from h = {first.step_size * 1e3:.4g} ms ({first.path}) to the largest "
-                         f"stable h = {last.step_size * 1e3:.4g} ms ({last.path}) max |e| after the settle time "
-                         f"changes by {growth[0]:+.3g} % (joint 1) and {growth[1]:+.3g} % (joint 2), the ISE "
-                         f"by {ise_growth[0]:+.3g} % and {ise_growth[1]:+.3g} %; peak |u| goes from "
-                         f"{max(j.peak_abs_u for j in first.joints):.4g} to {max(j.peak_abs_u for j in last.joints):.4g} N.")
-        elif stable:
-            lines.append(f"- rho = {rho:g}: only h = {stable[0].step_size * 1e3:.4g} ms is stable.")
-        else:
-            lines.append(f"- rho = {rho:g}: no stable step.")
+    for coupling in settings.couplings:
+        for rho in settings.rhos:
+            stable = sorted((p for p in points if p.rho == rho and p.coupling == coupling and p.stable),
+                            key=lambda p: p.step_size)
+            head = f"- {_coupling_words(coupling, order)}, rho = {rho:g}"
+            if len(stable) >= 2:
+                first, last = stable[0], stable[-1]
+                growth = [100 * (b.max_abs_error_after_settle / a.max_abs_error_after_settle - 1)
+                          for a, b in zip(first.joints, last.joints)]
+                ise_growth = [100 * (b.ise / a.ise - 1) for a, b in zip(first.joints, last.joints)]
+                lines.append(f"{head}: from h = {first.step_size * 1e3:.4g} ms ({first.path}) to the largest "
+                             f"stable h = {last.step_size * 1e3:.4g} ms ({last.path}) max |e| after the settle time "
+                             f"changes by {growth[0]:+.3g} % (joint 1) and {growth[1]:+.3g} % (joint 2), the ISE "
+                             f"by {ise_growth[0]:+.3g} % and {ise_growth[1]:+.3g} %; peak |u| goes from "
+                             f"{max(j.peak_abs_u for j in first.joints):.4g} to "
+                             f"{max(j.peak_abs_u for j in last.joints):.4g} N.")
+            elif stable:
+                lines.append(f"{head}: only h = {stable[0].step_size * 1e3:.4g} ms is stable.")
+            else:
+                lines.append(f"{head}: no stable step.")
     lines += ["", "## Every run", "",
-              "| rho | h (ms) | path | role | stable | ISE 1 | ISE 2 | max abs(e1) after settle | "
+              "| coupling | rho | h (ms) | path | role | stable | ISE 1 | ISE 2 | max abs(e1) after settle | "
               "max abs(e2) after settle | peak abs(u) | reason |",
-              "|---:|---:|---|---|---|---:|---:|---:|---:|---:|---|"]
+              "|---|---:|---:|---|---|---|---:|---:|---:|---:|---:|---|"]
     for p in _ordered(points):
         j1, j2 = p.joints
-        lines.append(f"| {p.rho:g} | {p.step_size * 1e3:.4g} | {p.path} | {p.role} | {'yes' if p.stable else 'no'} "
+        lines.append(f"| {p.coupling} | {p.rho:g} | {p.step_size * 1e3:.4g} | {p.path} | {p.role} "
+                     f"| {'yes' if p.stable else 'no'} "
                      f"| {_g(j1.ise)} | {_g(j2.ise)} | {_g(j1.max_abs_error_after_settle)} "
                      f"| {_g(j2.max_abs_error_after_settle)} | {_g(max(j1.peak_abs_u, j2.peak_abs_u))} "
                      f"| {p.reason.replace('|', '/')[:120]} |")
