@@ -1,16 +1,26 @@
 """Export a system description as an SSP 1.0 package (``.ssp``).
 
 The package holds ``SystemStructure.ssd`` and each FMU once under ``resources/``.
-The SSD has one ``Component`` per instance with a ``Connector`` for every input,
-output and parameter of its FMU, the instance's start values as an inline
-parameter set, the connections, and the start and stop times as
-``DefaultExperiment``.  SSP 1.0 has no place for a master's step sizes, so the
-base step, the step multiples, the algorithm and the order go into an
-``Annotation`` of type ``org.rnfc-cosim.master`` that other tools may ignore.
+The SSD has
+
+* one ``Component`` per instance with a ``Connector`` for every input, output and
+  parameter of its FMU;
+* the instance's start values as an inline parameter set; every component's set has
+  the same name, :data:`PARAMETER_SET`, so a tool that applies one named set (ecos
+  applies one) gets every component's values;
+* the connections;
+* ``Units``: every unit a connector uses, as SI base-unit exponents (from the FMU's
+  ``UnitDefinitions``, else read from the unit's name); a unit that is neither defined
+  nor readable is left off its connectors, with a warning;
+* ``DefaultExperiment`` with the start and stop times. SSP 1.0 has no place for a
+  master's step sizes, so the base step, the output interval, the step multiples, the
+  algorithm and the order go into an ``Annotation`` of type ``org.rnfc-cosim.master``
+  inside it, which other tools may ignore.
 """
 from __future__ import annotations
 
 import io
+import logging
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -18,14 +28,19 @@ from xml.etree import ElementTree as ET
 from .errors import ConfigError
 from .results import atomic_write_bytes
 from .description import SystemDescription
+from .units import SIUnit, parse_unit
 
-__all__ = ["export_ssp", "ANNOTATION_TYPE"]
+__all__ = ["export_ssp", "ANNOTATION_TYPE", "PARAMETER_SET"]
+
+_log = logging.getLogger(__name__)
 
 SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
 SSV = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
 COSIM = "urn:rnfc-cosim:master"
 ANNOTATION_TYPE = "org.rnfc-cosim.master"
+#: the name of every component's parameter set
+PARAMETER_SET = "parameters"
 
 for prefix, uri in (("ssd", SSD), ("ssc", SSC), ("ssv", SSV), ("cosim", COSIM)):
     ET.register_namespace(prefix, uri)
@@ -46,7 +61,40 @@ def _format(value) -> str:
     return str(value)
 
 
+def _declared_units(system: SystemDescription) -> dict[str, SIUnit]:
+    """The units the FMUs' UnitDefinitions give with a BaseUnit, by name."""
+    from fmpy import read_model_description
+
+    declared: dict[str, SIUnit] = {}
+    for path in {spec.fmu for spec in system.instances}:
+        for unit in read_model_description(str(path), validate=False).unitDefinitions:
+            base = unit.baseUnit
+            if base is not None and unit.name not in declared:
+                declared[unit.name] = SIUnit(tuple(int(getattr(base, n) or 0) for n in
+                                                   ("kg", "m", "s", "A", "K", "mol", "cd", "rad")),
+                                             float(base.factor or 1.0), float(base.offset or 0.0))
+    return declared
+
+
+def _connector_units(system: SystemDescription) -> dict[str, SIUnit]:
+    """Every unit a Real connector uses that can be written, by name (sorted)."""
+    declared = _declared_units(system)
+    units: dict[str, SIUnit] = {}
+    for spec in system.instances:
+        for var in spec.model.variables:
+            if var.type != "Real" or not var.unit or var.causality not in _CONNECTOR_KINDS or var.unit in units:
+                continue
+            unit = declared.get(var.unit) or parse_unit(var.unit)
+            if unit is None:
+                _log.warning("unit '%s' of %s.%s has no BaseUnit in the FMU and is not in the Modelica unit "
+                             "syntax; the SSP connector is written without a unit", var.unit, spec.name, var.name)
+                continue
+            units[var.unit] = unit
+    return dict(sorted(units.items()))
+
+
 def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> ET.Element:
+    units = _connector_units(system)
     root = ET.Element(_q(SSD, "SystemStructureDescription"), {"version": "1.0", "name": name})
     ssd_system = ET.SubElement(root, _q(SSD, "System"), {"name": name})
     elements = ET.SubElement(ssd_system, _q(SSD, "Elements"))
@@ -59,7 +107,7 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
             if kind is None:
                 continue
             connector = ET.SubElement(connectors, _q(SSD, "Connector"), {"name": var.name, "kind": kind})
-            type_attributes = {"unit": var.unit} if var.type == "Real" and var.unit else {}
+            type_attributes = {"unit": var.unit} if var.type == "Real" and var.unit in units else {}
             ET.SubElement(connector, _q(SSC, var.type if var.type != "Enumeration" else "Integer"),
                           type_attributes)
         if spec.parameters:
@@ -67,7 +115,7 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
             binding = ET.SubElement(bindings, _q(SSD, "ParameterBinding"))
             values = ET.SubElement(binding, _q(SSD, "ParameterValues"))
             parameter_set = ET.SubElement(values, _q(SSV, "ParameterSet"),
-                                          {"version": "1.0", "name": f"{spec.name}-parameters"})
+                                          {"version": "1.0", "name": PARAMETER_SET})
             parameters = ET.SubElement(parameter_set, _q(SSV, "Parameters"))
             for var_name, value in spec.parameters:
                 var = spec.model.variable(var_name)
@@ -80,7 +128,14 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
             ET.SubElement(connections, _q(SSD, "Connection"), {
                 "startElement": connection.source_instance, "startConnector": connection.source_variable,
                 "endElement": connection.target_instance, "endConnector": connection.target_variable})
-    annotations = ET.SubElement(ssd_system, _q(SSD, "Annotations"))
+    if units:
+        units_element = ET.SubElement(root, _q(SSD, "Units"))
+        for unit_name, unit in units.items():
+            unit_element = ET.SubElement(units_element, _q(SSC, "Unit"), {"name": unit_name})
+            ET.SubElement(unit_element, _q(SSC, "BaseUnit"), unit.attributes())
+    experiment = ET.SubElement(root, _q(SSD, "DefaultExperiment"), {
+        "startTime": repr(float(system.start_time)), "stopTime": repr(float(system.stop_time))})
+    annotations = ET.SubElement(experiment, _q(SSD, "Annotations"))
     annotation = ET.SubElement(annotations, _q(SSC, "Annotation"), {"type": ANNOTATION_TYPE})
     master = ET.SubElement(annotation, _q(COSIM, "Master"), {
         "stepSize": repr(float(system.step_size)),
@@ -90,8 +145,6 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
     for spec in system.instances:
         ET.SubElement(master, _q(COSIM, "Instance"),
                       {"name": spec.name, "stepMultiple": str(spec.step_multiple)})
-    ET.SubElement(root, _q(SSD, "DefaultExperiment"), {
-        "startTime": repr(float(system.start_time)), "stopTime": repr(float(system.stop_time))})
     return root
 
 
