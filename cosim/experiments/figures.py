@@ -103,6 +103,10 @@ def ise_figure(runs: Sequence, *, path: Path) -> Path:
 
 
 _COUPLING_STYLES = {"gauss-seidel": ("-", "o", ":"), "jacobi": ("--", "^", "-.")}
+#: Jacobi's points lie on Gauss-Seidel's (the error hardly depends on the coupling): drawn
+#: smaller and edged, on top, so that both show
+_COUPLING_MARKERS = {"gauss-seidel": {"markersize": 6}, "jacobi": {"markersize": 4, "markeredgecolor": "black",
+                                                                  "markeredgewidth": 0.6}}
 
 
 def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
@@ -133,7 +137,7 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
             for j, ax in zip((1, 2), axes):
                 ax.plot([row.step_size * 1e3 for row in master],
                         [row.joints[j - 1].max_abs_error_after_settle for row in master],
-                        marker=marker, linestyle=line, color=colour)
+                        marker=marker, linestyle=line, color=colour, **_COUPLING_MARKERS[coupling])
                 if monolithic:
                     ax.plot([row.step_size * 1e3 for row in monolithic],
                             [row.joints[j - 1].max_abs_error_after_settle for row in monolithic],
@@ -159,7 +163,8 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
     names = {"gauss-seidel": "Gauss-Seidel", "jacobi": "Jacobi"}
     for coupling in couplings:
         line, marker, limit_line = _COUPLING_STYLES[coupling]
-        handles.append(Line2D([], [], color="grey", linestyle=line, marker=marker, label=f"{names[coupling]} (master)"))
+        handles.append(Line2D([], [], color="grey", linestyle=line, marker=marker, **_COUPLING_MARKERS[coupling],
+                              label=f"{names[coupling]} (master)"))
         handles.append(Line2D([], [], color="grey", linestyle=limit_line, label=f"largest stable h, {names[coupling]}"))
     handles.append(Line2D([], [], color="grey", marker="o", markerfacecolor="none", linestyle="none",
                           label="bisection (monolithic loop)"))
