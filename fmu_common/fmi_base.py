@@ -74,6 +74,21 @@ _CONVERTERS = {"Real": float, "Integer": int, "Boolean": bool}
 _VARIABILITY = {name: Fmi2Variability[name] for name in ("fixed", "tunable", "continuous", "discrete")}
 
 
+def step_time_text(time: float, step_size: float) -> str:
+    """`time` (s) to the resolution of `step_size` for log messages: ``0.06``, not ``0.059999999999999998``.
+
+    Times are ``t0 + k h`` computed in floating point; their last digits are rounding, not
+    information, so a message shows as many decimals as the step size itself has.
+    """
+    if not (math.isfinite(time) and math.isfinite(step_size) and step_size > 0):
+        return f"{time:.9g}"
+    decimals = 0
+    while decimals < 15 and abs(round(step_size, decimals) - step_size) > 1e-12 * step_size:
+        decimals += 1
+    text = f"{time:.{decimals}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+
+
 class FMUCallFailed(RuntimeError):
     """Raised out of a callback after its message was logged; pythonfmu reports fmi2Fatal."""
 
@@ -418,14 +433,14 @@ class ProjectSlave(Fmi2Slave):
         raise FMUCallFailed(message)
 
     def _log_exception(self, function: str, exc: BaseException, status: Fmi2Status) -> None:
-        self.log(f"{function} at t = {self._time_for_log():.17g} s: {type(exc).__name__}: {exc}", status)
+        self.log(f"{function} at t = {self._time_for_log():.9g} s: {type(exc).__name__}: {exc}", status)
 
     def _time_for_log(self) -> float:
         return self._start_time
 
     def _discard_step(self, current_time: float, step_size: float, exc: Exception) -> bool:
         """Log why the model refused the step (fmi2Discard: its state stays) and return False."""
-        self.log(f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: "
+        self.log(f"fmi2DoStep at t = {step_time_text(current_time, step_size)} s, h = {step_size!r} s discarded: "
                  f"{type(exc).__name__}: {exc}", Fmi2Status.discard)
         return False
 
@@ -435,7 +450,7 @@ class ProjectSlave(Fmi2Slave):
             return None
         for name, value in zip(names, values):
             if not math.isfinite(value):
-                return f"input {name} = {value!r} is not finite at t = {time:.17g} s; step discarded"
+                return f"input {name} = {value!r} is not finite at t = {time:.9g} s; step discarded"
         return None
 
     # ------------------------------------------------------------------ FMI callbacks

@@ -24,7 +24,7 @@ from fmu_src.pendulum import (
     PendulumStepper,
     StepperSettings,
 )
-from fmu_common.fmi_base import ProjectSlave, VariableSpec
+from fmu_common.fmi_base import ProjectSlave, VariableSpec, step_time_text
 
 #: Filled in by the build; None when the adapter runs from the source tree.
 BUILD_INFO = None
@@ -200,9 +200,10 @@ class PendulumPlant(ProjectSlave):
         if abs(x[0]) > limit or abs(x[2]) > limit:
             stepper.set_state(before)
             self.log(
-                f"fmi2DoStep at t = {current_time:.17g} s, h = {step_size!r} s discarded: the "
-                f"pendulum diverged to q1 = {float(x[0])!r} rad, q2 = {float(x[2])!r} rad at t = "
-                f"{current_time + step_size:.17g} s, beyond divergence_limit = {limit!r} rad; "
+                f"fmi2DoStep at t = {step_time_text(current_time, step_size)} s, h = {step_size!r} s "
+                f"discarded: the pendulum diverged to q1 = {float(x[0]):.4g} rad, q2 = {float(x[2]):.4g} "
+                f"rad at t = {step_time_text(current_time + step_size, step_size)} s, beyond "
+                f"divergence_limit = {limit:.6g} rad; "
                 "the state stays that at the start of the step",
                 Fmi2Status.discard,
             )
