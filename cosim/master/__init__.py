@@ -15,7 +15,14 @@ another project could vendor this folder.  The pieces follow libcosim's split:
 * :mod:`.api` - :func:`simulate` and :func:`run_to_directory`;
 * :mod:`.errors` - the error hierarchy.
 """
-from .api import run_to_directory, simulate
+import logging as _logging
+
+# A library logs, it does not print: without this handler Python's last-resort handler would
+# write every WARNING (an FMU's discard message, say) to stderr of a program that never asked
+# for logging.  A program that configures logging sees everything as before.
+_logging.getLogger("cosim").addHandler(_logging.NullHandler())
+
+from .api import run_to_directory, simulate  # noqa: E402
 from .description import Connection, InstanceSpec, SystemDescription
 from .errors import ConfigError, CosimError, FMICallError, SimulationError, UsageError
 from .loading import load_system, system_from_dict

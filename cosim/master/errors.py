@@ -95,6 +95,25 @@ class ValidationFailure(CosimError):
     """A result trace does not match its reference (exit status 1)."""
 
 
+def failure_summary(message: str) -> str:
+    """One line for a run's failure message: its head plus the FMU's own reason, if it gave one.
+
+    `message` is ``str()`` of a :class:`SimulationError` (the head, then the FMU's recent log,
+    one line each); the full form stays in run.json and the manifests.
+    """
+    lines = str(message).splitlines()
+    if not lines:
+        return "no reason given"
+    reasons = [line.strip().split("] ", 1)[-1] for line in lines[1:]
+               if line.strip().startswith(("[DISCARD]", "[ERROR]", "[FATAL]"))]
+    head = lines[0]
+    if reasons:
+        category, sep, rest = reasons[-1].partition(": ")
+        reason = rest if sep and category.startswith("logStatus") else reasons[-1]  # pythonfmu's category
+        head = head.replace(": the FMU reported a failure", "") + ": " + reason
+    return head
+
+
 def did_you_mean(word: str, choices) -> str:
     """`` (did you mean 'x'?)`` for the closest of `choices` to `word`, or an empty string."""
     close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
