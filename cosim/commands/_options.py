@@ -43,3 +43,58 @@ def location_words(command: str, settings) -> list[str]:
     if settings.config is not None:
         words += ["--config", str(settings.config)]
     return words
+
+
+def prepare_output_dir(path, option: str = "--out") -> Path:
+    """Create the output folder `path` and make sure a file can be written into it.
+
+    Called before anything is built or run, so that a bad output path costs nothing.
+
+    Raises
+    ------
+    UsageError
+        One line naming the option, the path and the reason (a file, a read-only
+        folder, no permission...): exit status 2.
+    """
+    import os
+    import tempfile
+
+    from ..master.errors import UsageError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        descriptor, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
+        os.close(descriptor)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
+    return path
+
+
+def prepare_output_file(path, option: str) -> Path:
+    """Check that the file `path` can be written (its folder is created); nothing else is touched.
+
+    Raises
+    ------
+    UsageError
+        When `path` is a folder or its folder cannot be written (exit status 2).
+    """
+    from ..master.errors import UsageError
+
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{option} {path}: is a folder, not a file")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise UsageError(f"{option} {path}: {path.parent} is a file, not a folder")
+    prepare_output_dir(path.parent, option=f"{option} {path}: folder")
+    return path
+
+
+def failure_line(error) -> str:
+    """One line for a failed run (see :func:`cosim.master.errors.failure_summary`)."""
+    from ..master.errors import failure_summary
+
+    return failure_summary("" if error is None else str(error))

@@ -23,13 +23,25 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..fmus.build import build_fmus
+    import sys
 
+    from ..fmus.build import FMU_SPECS, build_fmus, read_build_info, source_hash
+    from ._options import prepare_output_dir
+
+    out = prepare_output_dir(args.out)  # UsageError (exit 2) before anything is built
+    current = set()
+    for spec in FMU_SPECS:
+        target = out / f"{spec.model}.fmu"
+        info = read_build_info(target) if target.exists() else None
+        if not args.force and info is not None and info.get("source_hash") == source_hash(spec)[0]:
+            current.add(spec.model)
     try:
-        paths = build_fmus(args.out, force=args.force)
-    except (OSError, RuntimeError, ValueError) as exc:  # ValueError: pythonfmu's builder
-        logger.error("building the FMUs into %s failed: %s", args.out, exc)
+        paths = build_fmus(out, force=args.force)
+    except (RuntimeError, ValueError) as exc:  # ValueError: pythonfmu's builder
+        logger.debug("build failed", exc_info=True)
+        print(f"rnfc-cosim build: building the FMUs into {out} failed: {exc}", file=sys.stderr)
         return 1
-    for path in paths.values():
-        print(path)
+    parts = [f"{path} {'up to date, skipped' if model in current else 'built'}"
+             for model, path in paths.items()]
+    print(f"rnfc-cosim build: {'; '.join(parts)}")
     return 0

@@ -18,13 +18,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import sys
+
     from .. import load_system
     from ..master.ssp import export_ssp
+    from ._options import prepare_output_file
     from .run import parse_assignments
 
     system = load_system(args.config)
     if args.assignments:
         system = system.with_parameters(parse_assignments(args.assignments), key="--set")
+    prepare_output_file(args.out, "OUT.ssp")  # UsageError (exit 2) before anything is written
     path = export_ssp(system, args.out)
-    _log.info("wrote %s", path)
+    print(f"rnfc-cosim export-ssp: wrote {path} ({len(system.instances)} components, "
+          f"{len(system.connections)} connections)")
     return 0

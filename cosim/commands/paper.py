@@ -64,23 +64,39 @@ def _command(settings) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
+    import sys
+
     from ..experiments.paper import PaperSettings, check_paper_settings, run_paper
+    from ..experiments.runner import check_paper_config
+    from ._options import prepare_output_dir
 
     settings = PaperSettings(
         out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, step_size=args.step_size,
         stop_time=args.stop_time, rhos=tuple(args.rho), extra_rhos=tuple(args.extra_rho),
         ablation=not args.no_ablation, ablation_rho=args.ablation_rho, better_width=args.better_width,
         settle_time=args.settle_time, output_interval=args.output_interval, jobs=args.jobs)
+    # everything that can be wrong with the command line is found before anything is built
     check_paper_settings(settings)  # UsageError -> exit 2 (cosim.cli)
+    check_paper_config(settings.config)  # ConfigError -> exit 2
+    prepare_output_dir(settings.fmu_dir, "--fmu-dir")
+    prepare_output_dir(settings.out_dir, "--out")
     try:
         result = run_paper(settings, progress=None, command=_command(settings))
-    except (OSError, RuntimeError, SimulationError) as exc:
-        _log.error("the paper's experiment failed: %s", exc)
+    except (RuntimeError, SimulationError) as exc:
+        _log.debug("the paper's experiment failed", exc_info=True)
+        print(f"rnfc-cosim paper: failed: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
-    for role in ("fig4", "fig5", "fig6", "summary_md", "summary_csv"):
-        print(result.files[role])
-    if not result.completed:
-        failed = [s.run.case.name for s in result.summaries if not s.run.completed]
-        _log.error("runs did not complete (files written, marked partial): %s", ", ".join(failed))
+    runs = [s.run for s in result.summaries]
+    if result.interrupted:
+        print(f"rnfc-cosim paper: interrupted; {len(runs)} finished run(s) written to "
+              f"{settings.out_dir / 'traces'}, manifest.json says \"interrupted\"", file=sys.stderr)
         return 1
+    failed = [run.case.name for run in runs if not run.completed]
+    wrote = (f"wrote fig4_q1.png, fig5_q2.png, fig6_ise.png, summary.md, summary.csv, conditioning.csv, "
+             f"manifest.json and {len(runs)} traces to {settings.out_dir}")
+    if failed:
+        print(f"rnfc-cosim paper: {len(failed)} of {len(runs)} runs failed ({', '.join(failed)}); {wrote}, "
+              f"marked partial", file=sys.stderr)
+        return 1
+    print(f"rnfc-cosim paper: {wrote} ({len(runs)} runs, {result.wall_time:.0f} s)")
     return 0

@@ -66,17 +66,20 @@ def apply_overrides(system, args):
 
 def main(args: argparse.Namespace) -> int:
     from .. import load_system, run_to_directory
+    from ._options import failure_line, prepare_output_dir
 
     system = apply_overrides(load_system(args.config), args)
     out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
+    prepare_output_dir(out)  # UsageError (exit 2) before anything runs
     result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
     if result.completed:
-        _log.info("completed %d steps in %.3f s; wrote %s", result.steps, result.wall_time, out)
+        print(f"rnfc-cosim run: wrote {out / 'result.csv'} and {out / 'run.json'} "
+              f"({result.steps} steps, {len(result.data)} samples, {result.wall_time:.2f} s)")
         return 0
-    print(f"rnfc-cosim run: simulation failed: {result.error}", file=sys.stderr)
     if len(result.data):
         extent = f"{len(result.data)} samples, up to t = {result.data['time'][-1]:.9g} s"
     else:
         extent = "no samples: the run failed before the first one"
-    print(f"rnfc-cosim run: partial results ({extent}) in {out}", file=sys.stderr)
+    what = "interrupted" if result.interrupted else f"simulation failed: {failure_line(result.error)}"
+    print(f"rnfc-cosim run: {what}; partial results ({extent}) in {out}", file=sys.stderr)
     return 1

@@ -62,7 +62,11 @@ def _command(settings) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
+    import sys
+
+    from ..experiments.runner import check_paper_config
     from ..experiments.step_study import StepStudySettings, check_step_study_settings, run_step_study
+    from ._options import prepare_output_dir
 
     settings = StepStudySettings(
         out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, rhos=tuple(args.rho), couplings=tuple(args.coupling),
@@ -70,11 +74,21 @@ def main(args: argparse.Namespace) -> int:
         stop_time=args.stop_time, settle_time=args.settle_time, error_limit=args.error_limit,
         bisect=not args.no_bisect, rel_tol=args.rel_tol, jobs=args.jobs)
     check_step_study_settings(settings)  # UsageError -> exit 2 (cosim.cli)
+    check_paper_config(settings.config)  # ConfigError -> exit 2
+    prepare_output_dir(settings.fmu_dir, "--fmu-dir")
+    prepare_output_dir(settings.out_dir, "--out")
     try:
         result = run_step_study(settings, progress=None, command=_command(settings))
-    except (OSError, RuntimeError, SimulationError) as exc:
-        _log.error("the step study failed: %s", exc)
+    except (RuntimeError, SimulationError) as exc:
+        _log.debug("the step study failed", exc_info=True)
+        print(f"rnfc-cosim step-study: failed: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
-    for role in ("plot", "table_md", "points_csv", "limits_csv"):
-        print(result.files[role])
+    if result.interrupted:
+        print(f"rnfc-cosim step-study: interrupted; {len(result.points)} finished run(s) in "
+              f"{settings.out_dir / 'step_study.csv'}, manifest.json says \"interrupted\"", file=sys.stderr)
+        return 1
+    unstable = sum(1 for p in result.points if not p.stable)
+    print(f"rnfc-cosim step-study: wrote step_study.png, step_study.md, step_study.csv, limits.csv and "
+          f"manifest.json to {settings.out_dir} ({len(result.points)} runs, {unstable} of them "
+          f"unstable: findings, not failures)")
     return 0

@@ -13,7 +13,8 @@ then plant, as in ``experiments/paper.toml``).  The output folder receives the f
 ``summary.md``, ``summary.csv``, ``conditioning.csv``, one ``traces/<case>.npz`` per case
 (every recorded column) and ``manifest.json`` (settings, versions, per-case provenance and
 status).  Every file is written atomically; ``manifest.json`` says ``"status": "running"``
-while the job runs, and ``"partial": true`` when a case did not complete.
+while the job runs, ``"partial"`` when a case did not complete and ``"interrupted"`` after
+Ctrl-C (with the traces of the runs that had finished).
 """
 from __future__ import annotations
 
@@ -35,8 +36,8 @@ from ..master.results import atomic_write_bytes
 from ..master.description import SystemDescription
 from ..master.model_info import parse_value
 from .metrics import BasisConditioning, JointMetrics, basis_conditioning, joint_metrics
-from .runner import (Case, CaseRun, SettingsProblems, ensure_fmus, paper_system, run_cases,
-                     whole_multiple)
+from .runner import (Case, CaseRun, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus,
+                     paper_system, run_cases, whole_multiple)
 
 __all__ = ["PaperSettings", "PaperResult", "CaseSummary", "paper_cases", "validate_paper_settings",
            "check_paper_settings", "run_paper", "summarize_case", "write_traces", "read_trace"]
@@ -260,6 +261,8 @@ class PaperResult:
         Seconds for the whole job (FMU build check, runs, figures, files).
     completed : bool
         Every case reached its stop time.
+    interrupted : bool
+        Ctrl-C stopped the job; `summaries` holds the runs that had finished.
     """
 
     settings: PaperSettings
@@ -267,6 +270,7 @@ class PaperResult:
     files: dict
     wall_time: float
     completed: bool
+    interrupted: bool = False
 
 
 def write_traces(path: Path, data: np.ndarray) -> None:
@@ -302,6 +306,10 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
               command: Sequence[str] | None = None) -> PaperResult:
     """Build the FMUs if needed, co-simulate every case and write figures and summary.
 
+    The order: the settings and the system description are checked, the FMUs are built
+    when missing or stale, the system is validated against them; only then is the output
+    folder written (``manifest.json`` first, ``"status": "running"``).
+
     Parameters
     ----------
     settings : PaperSettings
@@ -310,41 +318,70 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     command : sequence of str, optional
         The command line, recorded in manifest.json.
 
+    Returns
+    -------
+    PaperResult
+        ``interrupted`` is True after Ctrl-C: the traces of the runs that had finished and
+        ``manifest.json`` (``"status": "interrupted"``) are written, the figures and the
+        summary are not.
+
     Raises
     ------
     UsageError
         For unusable settings (nothing is run).
     ConfigError
-        For a missing or broken system description.
+        For a missing or broken system description (nothing is run or written).
     """
     from . import figures, summary
 
     check_paper_settings(settings)
+    check_paper_config(settings.config)
     started = time.perf_counter()
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    out = Path(settings.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    manifest_path = out / "manifest.json"
-    header = {"command": list(command) if command is not None else None, "rnfc_cosim": __version__,
-              "started_at": started_at, "settings": _settings_dict(settings)}
-    _write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
-
     fmu_paths = ensure_fmus(settings.fmu_dir)
     system = paper_system(fmu_paths, config=settings.config, step_size=settings.step_size,
                           stop_time=settings.stop_time, output_interval=settings.output_interval)
     cases = paper_cases(settings)
-    runs = run_cases(system, cases, jobs=settings.jobs, progress=progress, description="paper")
+    for case in cases:  # every case's start values are checked before the first file is written
+        system.with_parameters(dict(case.parameters), key=f"case {case.name}")
+
+    out = Path(settings.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / "manifest.json"
+    header = {"command": list(command) if command is not None else None, "rnfc_cosim": __version__,
+              "started_at": started_at, "settings": _settings_dict(settings),
+              "fmus": {name: str(path) for name, path in fmu_paths.items()}}
+    _write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
+
+    files: dict[str, Path] = {}
+    try:
+        runs = run_cases(system, cases, jobs=settings.jobs, progress=progress, description="paper")
+    except CasesInterrupted as interrupt:
+        for run in interrupt.finished:
+            files[f"trace:{run.case.name}"] = _write_case_trace(out, run)
+        wall_time = time.perf_counter() - started
+        _write_json(manifest_path, {
+            **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
+            "wall_time_s": wall_time,
+            "files": {role: str(path.relative_to(out)) for role, path in files.items()},
+            "cases": [{"name": case.name, "label": case.label, "group": case.group,
+                       "parameters": dict(case.parameters),
+                       "status": _case_status(next((r for r in interrupt.finished if r.case == case), None))}
+                      for case in cases],
+        })
+        files["manifest"] = manifest_path
+        summaries = tuple(summarize_case(run, system, settle_time=settings.settle_time)
+                          for run in interrupt.finished)
+        return PaperResult(settings=settings, summaries=summaries, files=files, wall_time=wall_time,
+                           completed=False, interrupted=True)
 
     width = float(settings.better_width)
     conditioning_cases = {f"rho_{settings.ablation_rho:g}", f"mf_width_{width:g}_rho_{settings.ablation_rho:g}"}
     summaries = tuple(summarize_case(run, system, settle_time=settings.settle_time,
                                      conditioning=settings.ablation and run.case.name in conditioning_cases)
                       for run in runs)
-    files: dict[str, Path] = {}
     for run in runs:
-        path = out / "traces" / f"{run.case.name}.npz"
-        write_traces(path, run.data)
-        files[f"trace:{run.case.name}"] = path
+        files[f"trace:{run.case.name}"] = _write_case_trace(out, run)
     figure_runs = [s.run for s in summaries if s.run.case.group == "rho"]
     files["fig4"] = figures.tracking_figure(figure_runs, joint=1, path=out / "fig4_q1.png")
     files["fig5"] = figures.tracking_figure(figure_runs, joint=2, path=out / "fig5_q2.png")
@@ -359,14 +396,27 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     wall_time = time.perf_counter() - started
     _write_json(manifest_path, {
         **header, "status": "completed" if completed else "partial", "completed": completed,
-        "partial": not completed, "wall_time_s": wall_time,
-        "fmus": {name: str(path) for name, path in fmu_paths.items()},
+        "partial": not completed, "interrupted": False, "wall_time_s": wall_time,
         "files": {role: str(path.relative_to(out)) for role, path in files.items()},
         "cases": [{"name": s.run.case.name, "label": s.run.case.label, "group": s.run.case.group,
-                   "parameters": dict(s.run.case.parameters), "completed": s.run.completed,
-                   "error": s.run.error, "wall_time_s": s.run.wall_time, "run": s.run.manifest}
+                   "parameters": dict(s.run.case.parameters), "status": _case_status(s.run),
+                   "completed": s.run.completed, "error": s.run.error, "wall_time_s": s.run.wall_time,
+                   "run": s.run.manifest}
                   for s in summaries],
     })
     files["manifest"] = manifest_path
     return PaperResult(settings=settings, summaries=summaries, files=files, wall_time=wall_time,
                        completed=completed)
+
+
+def _write_case_trace(out: Path, run: CaseRun) -> Path:
+    path = out / "traces" / f"{run.case.name}.npz"
+    write_traces(path, run.data)
+    return path
+
+
+def _case_status(run: CaseRun | None) -> str:
+    """``completed``, ``failed`` or ``not run`` (interrupted before it came back)."""
+    if run is None:
+        return "not run"
+    return "completed" if run.completed else "failed"

@@ -17,18 +17,21 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..master.errors import ConfigError
+from ..master.errors import ConfigError, failure_summary
 from ..master.description import SystemDescription
 from ..master.loading import load_system, system_from_dict
 
-__all__ = ["Case", "CaseRun", "find_paper_config", "ensure_fmus", "paper_system", "run_cases"]
+__all__ = ["Case", "CaseRun", "CasesInterrupted", "find_paper_config", "check_paper_config", "ensure_fmus",
+           "paper_system", "run_cases"]
 
 _log = logging.getLogger(__name__)
 
-#: where the paper's system description is looked for, in order (package data first)
-_CONFIG_CANDIDATES = (
-    Path(__file__).resolve().parents[2] / "experiments" / "paper.toml",
-)
+#: the paper's system description as installed: the repository's experiments/*.toml ship as the
+#: package data cosim.experiments.configs (pyproject.toml)
+PACKAGED_CONFIG = Path(__file__).resolve().parent / "configs" / "paper.toml"
+#: the same file in a source checkout (an editable install runs the package from the checkout)
+_SOURCE_ROOT = Path(__file__).resolve().parents[2]
+SOURCE_CONFIG = _SOURCE_ROOT / "experiments" / "paper.toml"
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,14 @@ class Case:
     def parameter(self, qualified_name: str, default: Any = None) -> Any:
         """The value this case sets for `qualified_name`, or `default`."""
         return dict(self.parameters).get(qualified_name, default)
+
+
+class CasesInterrupted(KeyboardInterrupt):
+    """Ctrl-C while cases ran; ``finished`` holds the runs that had come back, in case order."""
+
+    def __init__(self, finished: list):
+        super().__init__("interrupted")
+        self.finished = finished
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,7 +123,14 @@ def whole_multiple(span: float, step: float) -> bool:
 
 
 def find_paper_config(config: str | Path | None = None) -> Path:
-    """The paper's system description: `config` if given, else the project's ``paper.toml``.
+    """The paper's system description, by the rule the README states.
+
+    1. `config` (``--config``), relative to the current directory, if given;
+    2. else the ``paper.toml`` shipped with the package (``cosim/experiments/configs/`` in
+       an installed copy);
+    3. else, in a source checkout (an editable install), the repository's ``experiments/paper.toml``.
+
+    The current directory plays no part otherwise, so the commands work from any folder.
 
     Raises
     ------
@@ -122,13 +140,57 @@ def find_paper_config(config: str | Path | None = None) -> Path:
     if config is not None:
         path = Path(config)
         if not path.is_file():
-            raise ConfigError("configuration file does not exist", source=str(path))
+            raise ConfigError("configuration file does not exist", source=str(path), key="--config")
         return path
-    for candidate in _CONFIG_CANDIDATES:
+    candidates = [PACKAGED_CONFIG]
+    if (_SOURCE_ROOT / "pyproject.toml").is_file():
+        candidates.append(SOURCE_CONFIG)
+    for candidate in candidates:
         if candidate.is_file():
             return candidate
     raise ConfigError("the paper's system description was not found; looked for "
-                      + ", ".join(str(c) for c in _CONFIG_CANDIDATES) + " (give --config PATH)")
+                      + ", ".join(str(c) for c in candidates) + " (reinstall the package, or give --config PATH)")
+
+
+def check_paper_config(config: str | Path | None = None) -> Path:
+    """Find the system description and check what can be checked without the FMUs.
+
+    The file must exist, be TOML and have the tables and keys of the format; the rules that
+    need the FMUs' model descriptions (variable names, types) are checked when the system
+    is loaded with the built FMUs, still before anything is written or run.
+
+    Returns
+    -------
+    Path
+        The file (:func:`find_paper_config`).
+
+    Raises
+    ------
+    ConfigError
+    """
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    path = find_paper_config(config)
+    try:
+        with open(path, "rb") as stream:
+            data = tomllib.load(stream)
+    except OSError as exc:
+        raise ConfigError(f"cannot read the file: {exc.strerror or exc}", source=str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", source=str(path)) from None
+    instances = data.get("instances")
+    for name in ("plant", "controller"):
+        if not isinstance(instances, dict) or name not in instances:
+            raise ConfigError(f"the paper's experiment needs an instance '{name}' (it runs the freshly "
+                              f"built FMUs there)", source=str(path), key=f"instances.{name}")
+    experiment = data.get("experiment")
+    for key in ("step_size", "stop_time"):
+        if not isinstance(experiment, dict) or key not in experiment:
+            raise ConfigError(f"missing required key '{key}'", source=str(path), key=f"experiment.{key}")
+    return path
 
 
 def ensure_fmus(fmu_dir: str | Path) -> dict[str, Path]:
@@ -203,7 +265,8 @@ def _run_one(config: dict, source: str | None, case: Case) -> CaseRun:
 
 
 def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1,
-              progress: bool | None = None, description: str = "cases") -> list[CaseRun]:
+              progress: bool | None = None, description: str = "cases",
+              failure_level: int = logging.ERROR) -> list[CaseRun]:
     """Co-simulate every case through the master; results in the order of `cases`.
 
     Parameters
@@ -218,12 +281,17 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
         is a terminal".
     description : str
         Label of the progress bar.
+    failure_level : int
+        Logging level of the one message per run that did not complete: ERROR, or INFO
+        where failures are expected findings (the step study's unstable steps).
 
     Raises
     ------
     ConfigError
         If a case sets an unknown variable or a value of the wrong type (checked before
         anything runs).
+    CasesInterrupted
+        On Ctrl-C, with the runs that had finished (the workers are stopped).
     """
     for case in cases:  # every case's settings are checked before the first run
         _case_system(system, case)
@@ -242,19 +310,22 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
         with context.Pool(processes=max(1, min(jobs, len(cases)))) as pool:
             pending = [(index, pool.apply_async(_run_one, (config, system.source, case)))
                        for index, case in enumerate(cases)]
-            for index, handle in pending:
-                runs[index] = _finish(handle.get(), bar)
+            try:
+                for index, handle in pending:
+                    runs[index] = _finish(handle.get(), bar, failure_level)
+            except KeyboardInterrupt:
+                raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
     finally:
         if bar is not None:
             bar.close()
     return [runs[index] for index in range(len(cases))]
 
 
-def _finish(run: CaseRun, bar) -> CaseRun:
+def _finish(run: CaseRun, bar, failure_level: int) -> CaseRun:
     if run.completed:
         _log.info("%s: completed in %.1f s", run.case.name, run.wall_time)
     else:
-        _log.error("%s: did not complete: %s", run.case.name, run.error)
+        _log.log(failure_level, "%s: did not complete: %s", run.case.name, failure_summary(run.error))
     if bar is not None:
         bar.set_postfix_str(run.case.name)
         bar.update(1)

@@ -45,7 +45,8 @@ from ..master.errors import UsageError
 from ..master.results import atomic_write_bytes
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
-from .runner import Case, SettingsProblems, ensure_fmus, paper_system, run_cases, whole_multiple
+from .runner import (Case, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus, paper_system,
+                     run_cases, whole_multiple)
 
 __all__ = ["StepStudySettings", "StepPoint", "StabilityLimit", "StepStudyResult", "validate_step_study_settings",
            "check_step_study_settings", "run_step_study", "EXPECTED_LIMITS"]
@@ -223,11 +224,14 @@ class StabilityLimit:
 
 @dataclass(frozen=True)
 class StepStudyResult:
+    """What :func:`run_step_study` produced (``interrupted``: Ctrl-C; `points` are the runs that came back)."""
+
     settings: StepStudySettings
     points: tuple[StepPoint, ...]
     limits: dict
     files: dict
     wall_time: float
+    interrupted: bool = False
 
 
 def _stability(completed: bool, joints: Sequence[JointMetrics], *, error_limit: float, reason: str) -> tuple[bool, str]:
@@ -329,23 +333,47 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
     from . import figures
 
     check_step_study_settings(settings)
+    check_paper_config(settings.config)
     started = time.perf_counter()
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    fmu_paths = ensure_fmus(settings.fmu_dir)
+    system = paper_system(fmu_paths, config=settings.config, stop_time=settings.stop_time)
     out = Path(settings.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     header = {"command": list(command) if command is not None else None, "rnfc_cosim": __version__,
               "started_at": started_at,
-              "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()}}
+              "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()},
+              "fmus": {name: str(path) for name, path in fmu_paths.items()}}
     _write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
+    try:
+        return _study(settings, system, out, header, started, command, progress)
+    except KeyboardInterrupt as interrupt:  # CasesInterrupted from the master runs, or the in-process bisection
+        # the master runs that came back are findings worth keeping: step_study.csv holds them
+        finished = interrupt.finished if isinstance(interrupt, CasesInterrupted) else []
+        points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size,
+                                role=run.case.group, settings=settings) for run in finished]
+        files = {"points_csv": _write_points_csv(out / "step_study.csv", points)}
+        _write_json(out / "manifest.json", {
+            **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
+            "wall_time_s": time.perf_counter() - started,
+            "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()}})
+        files["manifest"] = out / "manifest.json"
+        return StepStudyResult(settings=settings, points=tuple(points), limits={}, files=files,
+                               wall_time=time.perf_counter() - started, interrupted=True)
 
-    fmu_paths = ensure_fmus(settings.fmu_dir)
-    system = paper_system(fmu_paths, config=settings.config, stop_time=settings.stop_time)
+
+def _study(settings, system, out, header, started, command, progress) -> StepStudyResult:
+    """The study proper, once the system is valid and the output folder holds a running manifest."""
+    from . import figures
+
     order = tuple(system.resolved_order())
     grid_cases = [Case(name=f"{coupling}_rho_{rho:g}_h_{step * 1e3:g}ms",
                        label=f"{coupling}, rho = {rho:g}, h = {step * 1e3:g} ms", group="grid",
                        parameters=(("controller.rho", float(rho)),), step_size=float(step), algorithm=coupling)
                   for coupling in settings.couplings for rho in settings.rhos for step in sorted(settings.steps)]
-    runs = run_cases(system, grid_cases, jobs=settings.jobs, progress=progress, description="step grid")
+    # an unstable step is what the study looks for: its failed run is a finding (INFO), not an error
+    runs = run_cases(system, grid_cases, jobs=settings.jobs, progress=progress,
+                     description="step grid", failure_level=logging.INFO)
     points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size, role="grid",
                             settings=settings) for run in runs]
 
@@ -390,7 +418,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
                                           step_size=settings.stop_time / n, algorithm=coupling))
     if confirmations:
         confirm_runs = run_cases(system, confirmations, jobs=settings.jobs, progress=progress,
-                                 description="confirmation")
+                                 description="confirmation", failure_level=logging.INFO)
         confirm_points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size,
                                         role="confirmation", settings=settings) for run in confirm_runs]
         points.extend(confirm_points)
@@ -418,8 +446,8 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
     completed = True  # unstable runs are findings here, not failures
     wall_time = time.perf_counter() - started
     _write_json(out / "manifest.json", {
-        **header, "status": "completed", "completed": completed, "partial": False, "wall_time_s": wall_time,
-        "fmus": {name: str(path) for name, path in fmu_paths.items()},
+        **header, "status": "completed", "completed": completed, "partial": False, "interrupted": False,
+        "wall_time_s": wall_time,
         "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()},
     })
     files["manifest"] = out / "manifest.json"
