@@ -181,14 +181,14 @@ def test_paper_summary_numbers_equal_those_recomputed_from_the_traces(paper_run)
         assert data["time"][-1] == pytest.approx(STOP)
         e = data[f"controller.e{j}"][1:]
         sampled_at = data["time"][1:] - STEP
-        assert float(row["ise"]) == data[f"controller.ise{j}"][-1]
-        assert float(row["max_abs_error_after_settle"]) == np.abs(e[sampled_at >= SETTLE - 1e-12]).max()
-        assert float(row["peak_abs_u"]) == np.abs(data[f"controller.u{j}"]).max()
-        assert float(row["rms_error"]) == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-12)
+        assert float(row["ise_rad2_s"]) == data[f"controller.ise{j}"][-1]
+        assert float(row["max_abs_error_after_settle_rad"]) == np.abs(e[sampled_at >= SETTLE - 1e-12]).max()
+        assert float(row["peak_abs_u_N"]) == np.abs(data[f"controller.u{j}"]).max()
+        assert float(row["rms_error_rad"]) == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-12)
         # and the controller's own integral agrees with the RMS of its samples
-        assert float(row["rms_error"]) == pytest.approx(math.sqrt(float(row["ise"]) / STOP), rel=1e-9)
+        assert float(row["rms_error_rad"]) == pytest.approx(math.sqrt(float(row["ise_rad2_s"]) / STOP), rel=1e-9)
         at_settle = data[f"controller.ise{j}"][data["time"] <= SETTLE + 1e-12][-1]
-        assert float(row["ise_after_settle"]) == pytest.approx(float(row["ise"]) - at_settle, abs=1e-15)
+        assert float(row["ise_after_settle_rad2_s"]) == pytest.approx(float(row["ise_rad2_s"]) - at_settle, abs=1e-15)
 
 
 @pytest.mark.fmu
@@ -223,7 +223,14 @@ def test_paper_failed_case_is_reported_and_marked_partial(built_fmus, tmp_path):
                                                                                "rho_0.12": True}
     _, rows = _read_csv(out / "summary.csv")
     assert {row["case"]: row["completed"] for row in rows} == {"rho_0.04": "False", "rho_0.12": "True"}
-    assert "PARTIAL RUN: rho_0.04 stopped" in (out / "summary.md").read_text()
+    text = (out / "summary.md").read_text()
+    assert "PARTIAL RUN: 1 of 2 runs failed: rho_0.04 failed at t = " in text
+    assert "nan" not in text and "n/a" not in text
+    claims = text.split("## Claims of section 6")[1].split("##")[0]
+    # no verdict from a failed run: the three claims that need every level are not evaluated
+    assert claims.count("**Not evaluated**") == 3 and "Reproduced" not in claims, claims
+    assert claims.count("rho_0.04 (failed at t = ") == 3
+    assert "| FAILED at t = " in text
     _png_size(out / "fig4_q1.png")
 
 

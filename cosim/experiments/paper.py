@@ -378,7 +378,8 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     width = float(settings.better_width)
     conditioning_cases = {f"rho_{settings.ablation_rho:g}", f"mf_width_{width:g}_rho_{settings.ablation_rho:g}"}
     summaries = tuple(summarize_case(run, system, settle_time=settings.settle_time,
-                                     conditioning=settings.ablation and run.case.name in conditioning_cases)
+                                     conditioning=settings.ablation and run.completed
+                                     and run.case.name in conditioning_cases)
                       for run in runs)
     for run in runs:
         files[f"trace:{run.case.name}"] = _write_case_trace(out, run)

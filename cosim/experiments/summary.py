@@ -25,16 +25,22 @@ from typing import Sequence
 
 import numpy as np
 
+from ..master.errors import failure_summary
 from ..master.results import atomic_write_bytes
 
 __all__ = ["SUMMARY_COLUMNS", "CONDITIONING_COLUMNS", "write_summary_csv", "write_conditioning_csv",
            "write_summary_md", "claims", "ablation_findings"]
 
-#: columns of summary.csv (one row per case and joint)
-SUMMARY_COLUMNS = ("case", "group", "label", "rho", "lambda", "adaptation", "mf_width", "disturbance",
-                   "joint", "ise", "ise_after_settle", "max_abs_error_after_settle", "rms_error",
-                   "peak_abs_u", "settle_time", "phi_norm_final", "theta_norm_final", "completed",
-                   "last_time")
+#: summary.csv's column for each quantity, the unit at the end of the name (one row per case and joint);
+#: rho, lambda and mf_width are dimensionless, ISE is the integral of e^2 dt in rad^2 s
+_CSV_NAMES = {"case": "case", "group": "group", "label": "label", "rho": "rho", "lambda": "lambda",
+              "adaptation": "adaptation", "mf_width": "mf_width", "disturbance": "disturbance", "joint": "joint",
+              "ise": "ise_rad2_s", "ise_after_settle": "ise_after_settle_rad2_s",
+              "max_abs_error_after_settle": "max_abs_error_after_settle_rad", "rms_error": "rms_error_rad",
+              "peak_abs_u": "peak_abs_u_N", "settle_time": "settle_time_s", "phi_norm_final": "phi_norm_final_N",
+              "theta_norm_final": "theta_norm_final_rad_per_s2", "completed": "completed",
+              "last_time": "last_time_s"}
+SUMMARY_COLUMNS = tuple(_CSV_NAMES.values())
 
 #: columns of conditioning.csv (one row per case analysed)
 CONDITIONING_COLUMNS = ("case", "mf_count", "mf_span", "mf_width", "samples", "n_rules", "numerical_rank",
@@ -79,8 +85,14 @@ def _csv_bytes(columns: Sequence[str], rows: Sequence[dict]) -> bytes:
 
 
 def write_summary_csv(path: Path, summaries: Sequence, *, settle_time: float) -> Path:
-    """Write summary.csv (floats with full precision, ``repr``), atomically."""
-    atomic_write_bytes(Path(path), _csv_bytes(SUMMARY_COLUMNS, _rows(summaries, settle_time=settle_time)))
+    """Write summary.csv (floats with full precision, ``repr``), atomically.
+
+    A failed run keeps its row, with ``completed`` False, ``last_time_s`` where it stopped
+    and the numbers of the part that ran (no verdict uses them).
+    """
+    rows = [{_CSV_NAMES[key]: value for key, value in row.items()}
+            for row in _rows(summaries, settle_time=settle_time)]
+    atomic_write_bytes(Path(path), _csv_bytes(SUMMARY_COLUMNS, rows))
     return Path(path)
 
 
@@ -118,19 +130,42 @@ def _fmt(value: float, digits: int = 3) -> str:
     return f"{value:.{digits}g}"
 
 
+def _failed_text(runs) -> str:
+    return ", ".join(f"{run.case.name} (failed at t = {_final(run, 'time'):.6g} s)" if len(run.data)
+                     else f"{run.case.name} (failed before the first sample)" for run in runs)
+
+
 def claims(summaries: Sequence) -> list[str]:
-    """One sentence per claim of section 6, each starting with its verdict in bold."""
-    main = sorted((s for s in summaries if s.run.case.group == "rho"), key=lambda s: s.parameters["rho"])
-    extra = sorted((s for s in summaries if s.run.case.group == "extra"), key=lambda s: s.parameters["rho"])
+    """One sentence per claim of section 6, each starting with its verdict in bold.
+
+    Every verdict is computed from completed runs only: a claim that needs a run that failed
+    is "**Not evaluated**", and the sentence names that run.
+    """
+    figure_levels = sorted((s for s in summaries if s.run.case.group == "rho"), key=lambda s: s.parameters["rho"])
+    extra_levels = sorted((s for s in summaries if s.run.case.group == "extra"), key=lambda s: s.parameters["rho"])
     sentences = []
-    if len(main) < 2:
+    if len(figure_levels) < 2:
         sentences.append("**Not tested**: the rho claims need at least two attenuation levels "
                          "(give several --rho).")
         return sentences
-    incomplete = [s.run.case.name for s in main + extra if not s.run.completed]
-    if incomplete:
-        sentences.append("**Caution**: the cases " + ", ".join(incomplete) + " did not complete; the "
-                         "verdicts below use their partial traces.")
+    failed = [s.run for s in figure_levels if not s.run.completed]
+    if failed:
+        needs = f"it needs a completed run at every level of the figures, and {_failed_text(failed)}"
+        sentences += [
+            f"**Not evaluated** (Fig. 6, the error integrals decrease as rho decreases): {needs}.",
+            f"**Not evaluated** (tracking without linguistic information): {needs}.",
+            f"**Not evaluated** (disturbance and approximation error attenuated, more so for smaller rho): "
+            f"{needs}.",
+        ]
+        larger = [s for s in extra_levels if s.parameters["rho"] > figure_levels[-1].parameters["rho"]]
+        if larger:
+            sentences.append(f"**Not evaluated** (poor H-infinity tracking at large rho, e.g. 0.15): it compares "
+                             f"with the smallest rho, and {_failed_text(failed)}.")
+        else:
+            sentences.append("**Not tested** (poor tracking at large rho, e.g. 0.15): no rho above the "
+                             "figures' levels was run (use --extra-rho 0.15).")
+        return sentences
+    main = figure_levels
     rho_text = ", ".join(f"{s.parameters['rho']:g}" for s in main)
     amplitudes = [max(_amplitude(s.run, j) for s in main) for j in (1, 2)]
 
@@ -145,8 +180,9 @@ def claims(summaries: Sequence) -> list[str]:
         f"**{verdict}** (Fig. 6, the error integrals decrease as rho decreases): for rho = {rho_text} the ISE "
         f"at the stop time is {' / '.join(_fmt(v) for v in ise[0])} rad^2 s for joint 1 and "
         f"{' / '.join(_fmt(v) for v in ise[1])} for joint 2; the initial transient (before the settle "
-        f"time) makes {min(transient):.3g}-{max(transient):.3g} % of these values, and the part accumulated "
-        f"after it is {' / '.join(_fmt(v) for v in tail[0])} and {' / '.join(_fmt(v) for v in tail[1])}.")
+        f"time) makes {_fmt(min(transient))}-{_fmt(max(transient))} % of these values, and the part "
+        f"accumulated after it is {' / '.join(_fmt(v) for v in tail[0])} and "
+        f"{' / '.join(_fmt(v) for v in tail[1])}.")
 
     # 2: tracking without linguistic information
     late = [[s.joints[j].max_abs_error_after_settle for s in main] for j in (0, 1)]
@@ -157,34 +193,40 @@ def claims(summaries: Sequence) -> list[str]:
     baseline = _baseline(summaries)
     off = next((s for s in summaries if s.run.case.name.startswith("adaptation_off")), None)
     if baseline is not None and off is not None:
-        change = max(abs(_relative(o.max_abs_error_after_settle, b.max_abs_error_after_settle))
-                     for o, b in zip(off.joints, baseline.joints))
-        ablation_note = (f"; with adaptation off the error after the settle time changes by at most "
-                         f"{100 * change:.2g} %, so the tracking is owed to the robust term (25) and the "
-                         f"reference-model terms of (15)-(17) with G_hat = g0 I, not to learned rules")
+        if off.run.completed and baseline.run.completed:
+            change = max(abs(_relative(o.max_abs_error_after_settle, b.max_abs_error_after_settle))
+                         for o, b in zip(off.joints, baseline.joints))
+            ablation_note = (f"; with adaptation off the error after the settle time changes by at most "
+                             f"{_fmt(100 * change, 2)} %, so the tracking is owed to the robust term (25) and the "
+                             f"reference-model terms of (15)-(17) with G_hat = g0 I, not to learned rules")
+        else:
+            ablation_note = (f"; the adaptation-off comparison is not evaluated: "
+                             f"{_failed_text([r for r in (off.run, baseline.run) if not r.completed])}")
     sentences.append(
         f"**{verdict}** (tracking without linguistic information, phi and theta starting at zero): the "
         f"largest |e| after the settle time, as a fraction of the reference amplitude (worse joint), is "
-        + ", ".join(f"{100 * f:.2g} % at rho = {s.parameters['rho']:g}" for f, s in zip(per_rho, main))
+        + ", ".join(f"{_fmt(100 * f, 2)} % at rho = {s.parameters['rho']:g}" for f, s in zip(per_rho, main))
         + f" (rule: below {100 * TRACKING_FRACTION:g} %){ablation_note}.")
 
     # 3: attenuation of the disturbance and the approximation error
     monotone = [_strictly_increasing(values) for values in late]
-    ratio_text = ""
-    if len(main) >= 2:
-        r0, r1 = main[0].parameters["rho"], main[-1].parameters["rho"]
-        ratios = [values[-1] / values[0] if values[0] > 0 else float("nan") for values in late]
-        ratio_text = (f"; from rho = {r0:g} to {r1:g} it grows {_fmt(ratios[0], 2)}x (joint 1) and "
-                      f"{_fmt(ratios[1], 2)}x (joint 2), against (rho ratio)^2 = {(r1 / r0) ** 2:.3g}, "
-                      f"as the robust gain 1/(2 rho^2) predicts")
+    r0, r1 = main[0].parameters["rho"], main[-1].parameters["rho"]
+    ratios = [values[-1] / values[0] if values[0] > 0 else float("nan") for values in late]
+    ratio_text = (f"; from rho = {r0:g} to {r1:g} it grows {_fmt(ratios[0], 2)}x (joint 1) and "
+                  f"{_fmt(ratios[1], 2)}x (joint 2), against (rho ratio)^2 = {(r1 / r0) ** 2:.3g}, "
+                  f"as the robust gain 1/(2 rho^2) predicts")
     no_disturbance = next((s for s in summaries if s.run.case.name.startswith("disturbance_off")), None)
     disturbance_text = ""
     if baseline is not None and no_disturbance is not None:
-        disturbance_text = (f"; at rho = {baseline.parameters['rho']:g}, switching the disturbance off "
-                            f"changes it from {_fmt(baseline.joints[0].max_abs_error_after_settle)} / "
-                            f"{_fmt(baseline.joints[1].max_abs_error_after_settle)} rad to "
-                            f"{_fmt(no_disturbance.joints[0].max_abs_error_after_settle)} / "
-                            f"{_fmt(no_disturbance.joints[1].max_abs_error_after_settle)} rad")
+        if baseline.run.completed and no_disturbance.run.completed:
+            disturbance_text = (f"; at rho = {baseline.parameters['rho']:g}, switching the disturbance off "
+                                f"changes it from {_fmt(baseline.joints[0].max_abs_error_after_settle)} / "
+                                f"{_fmt(baseline.joints[1].max_abs_error_after_settle)} rad to "
+                                f"{_fmt(no_disturbance.joints[0].max_abs_error_after_settle)} / "
+                                f"{_fmt(no_disturbance.joints[1].max_abs_error_after_settle)} rad")
+        else:
+            disturbance_text = (f"; the disturbance-off comparison is not evaluated: "
+                                f"{_failed_text([r for r in (baseline.run, no_disturbance.run) if not r.completed])}")
     verdict = "Reproduced" if all(monotone) else ("Partly reproduced" if any(monotone) else "Not reproduced")
     sentences.append(
         f"**{verdict}** (disturbance and approximation error attenuated, more so for smaller rho): the "
@@ -193,23 +235,25 @@ def claims(summaries: Sequence) -> list[str]:
         f"{disturbance_text}.")
 
     # 4: poor performance at large rho
-    larger = [s for s in extra if s.parameters["rho"] > main[-1].parameters["rho"]]
+    larger = [s for s in extra_levels if s.parameters["rho"] > main[-1].parameters["rho"]]
     if not larger:
         sentences.append("**Not tested** (poor tracking at large rho, e.g. 0.15): no rho above the "
                          "figures' levels was run (use --extra-rho 0.15).")
+    elif not larger[-1].run.completed:
+        sentences.append(f"**Not evaluated** (poor H-infinity tracking at large rho, e.g. 0.15): it needs the "
+                         f"run at rho = {larger[-1].parameters['rho']:g}, and {_failed_text([larger[-1].run])}.")
     else:
         s = larger[-1]
         errors = [s.joints[j].max_abs_error_after_settle for j in (0, 1)]
         fractions = [e / a for e, a in zip(errors, amplitudes)]
         poor = max(fractions) > POOR_FRACTION
         factor = max(e / b for e, b in zip(errors, (late[0][0], late[1][0])))
-        stable = "stays stable" if s.run.completed else "did not complete"
         sentences.append(
             f"**{'Reproduced' if poor else 'Not reproduced'}** (poor H-infinity tracking at large rho, "
             f"e.g. 0.15): at rho = {s.parameters['rho']:g} the largest |e| after the settle time is "
-            f"{_fmt(errors[0])} / {_fmt(errors[1])} rad, {100 * fractions[0]:.2g} % / "
-            f"{100 * fractions[1]:.2g} % of the amplitude (rule: above {100 * POOR_FRACTION:g} %) and up to "
-            f"{factor:.2g}x that at rho = {main[0].parameters['rho']:g}; the loop {stable}, so the "
+            f"{_fmt(errors[0])} / {_fmt(errors[1])} rad, {_fmt(100 * fractions[0], 2)} % / "
+            f"{_fmt(100 * fractions[1], 2)} % of the amplitude (rule: above {100 * POOR_FRACTION:g} %) and up to "
+            f"{_fmt(factor, 2)}x that at rho = {main[0].parameters['rho']:g}; the loop stays stable, so the "
             f"degradation is gradual, not a breakdown.")
     return sentences
 
@@ -228,13 +272,17 @@ def _relative(value: float, reference: float) -> float:
 
 
 def ablation_findings(summaries: Sequence) -> list[str]:
-    """One sentence per ablation case: its change against the baseline."""
+    """One sentence per ablation case: its change against the baseline (completed runs only)."""
     baseline = _baseline(summaries)
     if baseline is None:
         return []
     findings = []
     for s in summaries:
         if s.run.case.group != "ablation" or s.run.case.name.startswith("rho_"):
+            continue
+        if not (s.run.completed and baseline.run.completed):
+            failed = [r for r in (s.run, baseline.run) if not r.completed]
+            findings.append(f"{s.run.case.label}: not evaluated, {_failed_text(failed)}.")
             continue
         changes = []
         for metric in ("ise_after", "max_abs_error_after_settle"):
@@ -246,16 +294,20 @@ def ablation_findings(summaries: Sequence) -> list[str]:
                     value = getattr(s.joints[j], metric)
                     reference = getattr(baseline.joints[j], metric)
                 changes.append(_relative(value, reference))
-        largest = max(abs(c) for c in changes if not math.isnan(c)) if changes else float("nan")
-        size = ("no measurable effect (below 1 %)" if largest < 0.01 else
+        measured = [abs(c) for c in changes if not math.isnan(c)]
+        largest = max(measured) if measured else float("nan")
+        size = ("not measurable (zero baseline)" if math.isnan(largest) else
+                "no measurable effect (below 1 %)" if largest < 0.01 else
                 "a small effect (below 10 %)" if largest < 0.1 else "a large effect")
-        status = "" if s.run.completed else " [PARTIAL run]"
         findings.append(
-            f"{s.run.case.label}{status}: ISE after the settle time "
-            f"{100 * changes[0]:+.3g} % / {100 * changes[1]:+.3g} %, max |e| after the settle time "
-            f"{100 * changes[2]:+.3g} % / {100 * changes[3]:+.3g} % (joint 1 / joint 2) against the "
-            f"baseline: {size}.")
+            f"{s.run.case.label}: ISE after the settle time "
+            f"{_pct(changes[0])} / {_pct(changes[1])}, max |e| after the settle time "
+            f"{_pct(changes[2])} / {_pct(changes[3])} (joint 1 / joint 2) against the baseline: {size}.")
     return findings
+
+
+def _pct(change: float) -> str:
+    return "n/a" if math.isnan(change) else f"{100 * change:+.3g} %"
 
 
 # ----------------------------------------------------------------------------- markdown
@@ -265,11 +317,15 @@ def _table(rows: Sequence[dict]) -> list[str]:
              "| RMS e (rad) | peak abs(u) (N) | phi norm at T | theta norm at T | completed |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for row in rows:
+        if not row["completed"]:  # a failed run's numbers cover only the part that ran: not shown
+            stopped = ("before the first sample" if math.isnan(row["last_time"])
+                       else f"at t = {row['last_time']:.6g} s")
+            lines.append(f"| {row['label']} | {row['joint']} " + "| not evaluated " * 7 + f"| FAILED {stopped} |")
+            continue
         lines.append(
             f"| {row['label']} | {row['joint']} | {row['ise']:.4e} | {row['ise_after_settle']:.3e} "
             f"| {row['max_abs_error_after_settle']:.3e} | {row['rms_error']:.3e} | {row['peak_abs_u']:.4g} "
-            f"| {row['phi_norm_final']:.3g} | {row['theta_norm_final']:.3g} "
-            f"| {'yes' if row['completed'] else 'NO (partial)'} |")
+            f"| {row['phi_norm_final']:.3g} | {row['theta_norm_final']:.3g} | yes |")
     return lines
 
 
@@ -280,10 +336,11 @@ def write_summary_md(path: Path, summaries: Sequence, *, settings, wall_time: fl
     failed = [s.run for s in summaries if not s.run.completed]
     lines = ["# The paper's experiment (Lin & Chen, section 6): summary", ""]
     if failed:
-        lines += ["**PARTIAL RUN: " + "; ".join(f"{run.case.name} stopped at t = {_final(run, 'time'):.6g} s "
-                                                f"({run.error.splitlines()[0] if run.error else 'no reason given'})"
-                                                for run in failed)
-                  + ". The numbers of these cases cover only the part that ran.**", ""]
+        lines += [f"**PARTIAL RUN: {len(failed)} of {len(summaries)} runs failed: "
+                  + "; ".join(f"{run.case.name} failed "
+                              + (f"at t = {_final(run, 'time'):.6g} s" if len(run.data) else "before the first sample")
+                              + f" ({failure_summary(run.error)})" for run in failed)
+                  + ". No verdict below uses them; a verdict that needs them says \"not evaluated\".**", ""]
     lines += [
         f"Command: `{' '.join(command) if command else 'rnfc-cosim paper'}`",
         "",
