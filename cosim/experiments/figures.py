@@ -43,61 +43,92 @@ def _partial_note(run) -> str:
         return ""
     if not len(run.data):
         return " [FAILED: no samples]"
-    return f" [PARTIAL: stopped at t = {float(run.data['time'][-1]):.3g} s]"
+    return f" [FAILED at t = {float(run.data['time'][-1]):.3g} s]"
+
+
+def _rho_label(label: str) -> str:
+    """Case labels say "rho"; the figures say ρ."""
+    return label.replace("rho", "ρ")
+
+
+def _sample_times(run) -> np.ndarray:
+    """The instant each row's controller outputs were sampled: the start of the step that ended there."""
+    step = run.manifest["configuration"]["experiment"]["step_size"]
+    times = np.array(run.data["time"], dtype=float)
+    times[1:] -= step
+    return times
 
 
 def tracking_figure(runs: Sequence, *, joint: int, path: Path) -> Path:
-    """Fig. 4 (joint 1) or Fig. 5 (joint 2): ``q_i`` (dashed) against ``qd_i`` (solid) per rho.
+    """Fig. 4 (joint 1) or Fig. 5 (joint 2): ``q_i`` (dashed) against ``qd_i`` (solid) per ρ, and the error.
 
     Parameters
     ----------
     runs : sequence of CaseRun
-        One panel each, top to bottom.
+        One tracking panel each, top to bottom, on shared axes; below them one panel of the
+        tracking error ``e_i = qd_i - q_i`` of every run in mrad, on a symmetric log scale
+        that is linear within ±1 mrad, so that both the initial error (about 200 mrad) and
+        the residual error of the smallest ρ (about 1 mrad) can be read.
     joint : {1, 2}
     path : Path
         The PNG to write.
 
     Notes
     -----
-    ``qd_i`` is the controller's reference output; each row holds the sample taken at
-    the start of the step that ended at the row's time (see
-    :mod:`cosim.experiments.metrics`), so it is drawn at that instant.
+    ``qd_i`` and ``e_i`` are the controller's outputs; each row holds the sample taken at
+    the start of the step that ended at the row's time (see :mod:`cosim.experiments.metrics`),
+    so they are drawn at that instant.  Legends sit outside the axes, right of the panels.
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(len(runs), 1, figsize=(8.0, 2.2 * len(runs) + 1.0), sharex=True,
-                             squeeze=False, constrained_layout=True)
-    for k, (ax, run) in enumerate(zip(axes[:, 0], runs)):
+    n = len(runs)
+    fig, axes = plt.subplots(n + 1, 1, figsize=(9.0, 1.9 * n + 3.0), sharex=True, squeeze=False,
+                             gridspec_kw={"height_ratios": [1.0] * n + [1.3]}, constrained_layout=True)
+    axes = axes[:, 0]
+    error_ax = axes[-1]
+    tracking_axes = axes[:-1]
+    for ax in tracking_axes[1:]:
+        ax.sharey(tracking_axes[0])
+    for k, (ax, run) in enumerate(zip(tracking_axes, runs)):
         data = run.data
-        step = run.manifest["configuration"]["experiment"]["step_size"]
-        reference_time = np.array(data["time"], dtype=float)
-        reference_time[1:] -= step
-        ax.plot(reference_time, data[f"controller.qd{joint}"], color="black", linewidth=1.2,
+        colour = _COLOURS[k % len(_COLOURS)]
+        sampled = _sample_times(run)
+        ax.plot(sampled, data[f"controller.qd{joint}"], color="black", linewidth=1.2,
                 label=f"$q_{{d{joint}}}$ (reference)")
-        ax.plot(data["time"], data[f"plant.q{joint}"], color=_COLOURS[k % len(_COLOURS)], linestyle="--",
-                linewidth=1.4, label=f"$q_{joint}$ (response)")
+        ax.plot(data["time"], data[f"plant.q{joint}"], color=colour, linestyle="--", linewidth=1.4,
+                label=f"$q_{joint}$ (response)")
         ax.set_ylabel(f"$q_{joint}$ (rad)")
-        ax.set_title(f"{run.case.label}{_partial_note(run)}", fontsize=10)
+        ax.set_title(f"{_rho_label(run.case.label)}{_partial_note(run)}", fontsize=10, loc="left")
         ax.grid(True, alpha=0.4)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("time t (s)")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+        error_ax.plot(sampled, 1e3 * np.asarray(data[f"controller.e{joint}"]), color=colour, linewidth=1.1,
+                      label=_rho_label(run.case.label) + _partial_note(run))
+    error_ax.set_yscale("symlog", linthresh=1.0, linscale=1.0)
+    error_ax.axhline(0.0, color="black", linewidth=0.6)
+    error_ax.set_ylabel(f"$e_{joint} = q_{{d{joint}}} - q_{joint}$ (mrad)")
+    error_ax.set_title("tracking error (symmetric log scale, linear within ±1 mrad)", fontsize=10, loc="left")
+    error_ax.grid(True, which="major", alpha=0.4)
+    error_ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    error_ax.set_xlabel("time t (s)")
     fig.suptitle(f"Fig. {3 + joint}: tracking of $q_{{d{joint}}}$ by $q_{joint}$ "
                  "(co-simulation of the two FMUs)", fontsize=11)
     return _save(fig, path)
 
 
 def ise_figure(runs: Sequence, *, path: Path) -> Path:
-    """Fig. 6: the running integral of ``e_i^2 dt`` for each rho, one panel per joint."""
+    """Fig. 6: the running integral of ``e_i^2 dt`` for each ρ, one panel per joint, shared axes."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.3), sharex=True, sharey=True, layout="constrained")
     for j, ax in zip((1, 2), axes):
         for k, run in enumerate(runs):
             ax.plot(run.data["time"], run.data[f"controller.ise{j}"], color=_COLOURS[k % len(_COLOURS)],
-                    linewidth=1.4, label=f"{run.case.label}{_partial_note(run)}")
+                    linewidth=1.4, label=f"{_rho_label(run.case.label)}{_partial_note(run)}")
         ax.set_xlabel("time t (s)")
         ax.set_ylabel(f"$\\int_0^t e_{j}^2\\,d\\tau$ (rad$^2$ s)")
         ax.set_title(f"joint {j}", fontsize=10)
         ax.grid(True, alpha=0.4)
-        ax.legend(loc="lower right", fontsize=8)
+    axes[1].yaxis.set_tick_params(labelleft=True)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=max(1, len(labels)), fontsize=8, frameon=False)
     fig.suptitle("Fig. 6: running integral of the squared tracking error", fontsize=11)
     return _save(fig, path)
 
