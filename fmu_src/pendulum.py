@@ -1,6 +1,6 @@
 """The two-dimensional inverted pendulum of Lin & Chen, section 6.
 
-The model is the corrected reading of the scanned equations (NOTES.md section 1)::
+The model is the corrected reading of the scanned equations (docs/model.md, "The plant")::
 
     H(q) qdd + C(q, qd) + Z(q) = N(q) u + d(qd, t)
 
@@ -95,7 +95,7 @@ class PendulumParameters:
 
 
 class PendulumModel:
-    """Dynamics of the 2-D inverted pendulum (section 6, NOTES.md section 1).
+    """Dynamics of the 2-D inverted pendulum (section 6; docs/model.md, "The plant").
 
     Parameters
     ----------
@@ -112,7 +112,7 @@ class PendulumModel:
     Notes
     -----
     With ``c_i = cos q_i``, ``s_i = sin q_i``, ``a = m1^2 l^2 / (m0 + m1)`` and
-    ``b = m1 l^2``, H, C, Z and N are those printed in NOTES.md section 1; C2 has the
+    ``b = m1 l^2``, H, C, Z and N are those written out in docs/model.md, "The plant"; C2 has the
     three velocity products (the scan's duplicated line is dropped).
     """
 
@@ -187,7 +187,7 @@ class PendulumModel:
         return dh
 
     def coriolis(self, q, qd) -> np.ndarray:
-        """Coriolis and centrifugal vector C(q, qd), as printed (NOTES.md section 1).
+        """Coriolis and centrifugal vector C(q, qd), as printed (docs/model.md, "The plant").
 
         Parameters
         ----------

@@ -107,7 +107,7 @@ class ReferenceTrajectory:
 
     @classmethod
     def paper(cls) -> "ReferenceTrajectory":
-        """The targets of section 6 (NOTES.md section 2).
+        """The targets of section 6 (docs/model.md, "The paper's set-up").
 
         ``qd1 = (pi/15) sin t`` and ``qd2 = (pi/10) cos t``: the paper prints
         ``(pi/15) cos t + (pi/30) cos t``, which is ``(pi/10) cos t``.

@@ -1,6 +1,6 @@
 """The robust neuro-fuzzy controller (RNFC) of Lin & Chen, sections 2, 4 and 5.
 
-Control law (NOTES.md section 3), with e = yd - y and x = [y1, y1', ..., ym, ym']::
+Control law (docs/model.md, "The controller"), with e = yd - y and x = [y1, y1', ..., ym, ym']::
 
     xi = basis(x)                         fuzzy basis (10), shared by f_hat, G_hat and u_D
     f_hat = theta xi,  G_hat = w xi       fuzzy descriptions of f and G
@@ -10,7 +10,7 @@ Control law (NOTES.md section 3), with e = yd - y and x = [y1, y1', ..., ym, ym'
     u_D = phi xi - G_hat^-1 u_r           (16)
     u = lam u_D + (1 - lam) u_I           (17)
 
-Adaptive laws, with K = B G_hat standing in for the unknown B G (NOTES.md)::
+Adaptive laws, with K = B G_hat standing in for the unknown B G (docs/model.md)::
 
     phi_i'  =  alpha (G_hat^T s)_i xi     (26)
     theta_i' = -beta s_i xi               (27)
@@ -507,7 +507,7 @@ class RNFCController:
         self.P = self.riccati.P
         n = self.n
         positions, velocities = 2 * np.arange(m), 2 * np.arange(m) + 1
-        # Lambda^T e = alpha2 e_i + alpha1 e_i' (NOTES.md section 3).
+        # Lambda^T e = alpha2 e_i + alpha1 e_i' (docs/model.md, "The controller").
         self._lambda_map = np.zeros((m, n))
         self._lambda_map[np.arange(m), positions] = params.alpha2
         self._lambda_map[np.arange(m), velocities] = params.alpha1

@@ -47,7 +47,7 @@ def _compare(result, trace):
 
 @pytest.mark.parametrize("algorithm, rho, controller_multiple, stop_time", [
     ("gauss-seidel", 0.04, 1, 2.0),   # the paper's loop
-    ("jacobi", 0.12, 1, 1.0),         # Jacobi's one-step delay is unstable at rho = 0.04 (NOTES.md sec. 3)
+    ("jacobi", 0.12, 1, 1.0),         # Jacobi's one-step delay is unstable at rho = 0.04 (docs/model.md)
     ("gauss-seidel", 0.12, 4, 1.0),   # multi-rate: the controller samples every 4 plant steps
     ("jacobi", 0.12, 4, 1.0),
 ])

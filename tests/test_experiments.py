@@ -255,7 +255,7 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
         assert limit["confirmed_by_master"] == "True", limit
         assert float(limit["ise_agreement_master_vs_monolithic"]) < 1e-9
         found[coupling] = stable
-    assert 6.0 < found["gauss-seidel"] < 12.0  # the model document: about 9 ms at rho = 0.12
+    assert 6.0 < found["gauss-seidel"] < 12.0  # docs/model.md: about 9 ms at rho = 0.12
     # Jacobi's extra step of delay: the limit is about half the ideal loop's (4-5 ms in 20 s runs)
     assert 0.3 < found["jacobi"] / found["gauss-seidel"] < 0.7, found
     _, points = _read_csv(out / "step_study.csv")

@@ -120,7 +120,7 @@ def test_the_hand_solved_lyapunov_block_is_p():
         P = RNFCController(RNFCParameters(alpha1=alpha1, alpha2=alpha2, q_weight=q, mf_count=2)).P
         np.testing.assert_allclose(P[:2, :2], [[p11, p12], [p12, p22]], rtol=1e-12)
         np.testing.assert_allclose(P[2:, 2:], [[p11, p12], [p12, p22]], rtol=1e-12)
-    assert oracle.lyapunov_block(2.0, 1.0, 10.0) == (15.0, 5.0, 5.0)  # the model document's value
+    assert oracle.lyapunov_block(2.0, 1.0, 10.0) == (15.0, 5.0, 5.0)  # docs/model.md, "The controller"
 
 
 def test_the_decoupling_network_is_the_solve_where_the_couplings_are_well_conditioned():

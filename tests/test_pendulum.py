@@ -1,4 +1,4 @@
-"""Tests of fmu_src.pendulum: the corrected model of NOTES.md section 1 and its stepper."""
+"""Tests of fmu_src.pendulum: the corrected model of docs/model.md, "The plant" and its stepper."""
 from __future__ import annotations
 
 import json
@@ -80,7 +80,7 @@ def test_zero_gravity_is_allowed():
     np.testing.assert_array_equal(model.gravity([0.4, -0.3]), [0.0, 0.0])
 
 
-# -- values at the origin (NOTES.md section 1) ------------------------------------------
+# -- values at the origin (docs/model.md, "The plant") ------------------------------------------
 
 
 def test_values_at_the_origin(model):
@@ -135,7 +135,7 @@ def test_inertia_derivative_matches_finite_differences(model):
 
 
 def test_coriolis_is_built_from_christoffel_symbols(model):
-    # the printed C (NOTES.md section 1) against sum_jk Gamma_ijk qd_j qd_k with Gamma
+    # the printed C (docs/model.md, "The plant") against sum_jk Gamma_ijk qd_j qd_k with Gamma
     # from finite differences of H: this fails with the scan's duplicated C2 line
     for x in random_states(30):
         q, qd = x[0::2], x[1::2]
@@ -179,7 +179,7 @@ def test_gravity_is_the_gradient_of_the_potential(model):
         np.testing.assert_allclose(model.gravity(q), grad, rtol=0, atol=1e-9)
 
 
-# -- disturbance (NOTES.md section 2) ---------------------------------------------------
+# -- disturbance (docs/model.md, "The paper's set-up") ---------------------------------------------------
 
 
 def test_disturbance_as_printed():

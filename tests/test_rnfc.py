@@ -375,8 +375,8 @@ def _closed_loop_ise(controller, *, stop_time=10.0, h=1e-3):
 
 @pytest.mark.slow
 def test_each_adaptive_law_has_the_sign_that_lowers_the_tracking_error():
-    """With the paper's gains the robust term hides the laws (a badly conditioned basis, see
-    the model document); a narrow basis and large gains make each law's sign visible in
+    """With the paper's gains the robust term hides the laws (a badly conditioned basis,
+    docs/model.md, "The paper's set-up"); a narrow basis and large gains make each law's sign visible in
     closed loop, by performance rather than by retyping the formulas.
 
     The factors 0.97 and 0.99 are pins taken from observed output, not bounds derived from

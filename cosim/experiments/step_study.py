@@ -2,7 +2,7 @@
 
 The robust term (25) has the gain ``5 / (2 rho^2)`` per subsystem; held over a
 communication step h it makes the sampled loop unstable beyond roughly 1 ms at
-rho = 0.04 (NOTES.md section 3).  For each rho the study
+rho = 0.04 (docs/model.md, "Sampled control and the step limit").  For each rho the study
 
 1. co-simulates the paper's set-up **through the master** at every step of a grid
    (default 0.25 to 16 ms, all dividing 20 s) and records the error numbers of the summary,
@@ -53,7 +53,7 @@ __all__ = ["StepStudySettings", "StepPoint", "StabilityLimit", "StepStudyResult"
 
 _log = logging.getLogger(__name__)
 
-#: the model document's estimate of the largest stable step (s) per rho, for the ideal
+#: docs/model.md's estimate ("Sampled control and the step limit") of the largest stable step (s) per rho, for the ideal
 #: sampled loop (Gauss-Seidel, controller first); Jacobi adds one step of delay
 EXPECTED_LIMITS = {0.04: 1e-3, 0.08: 4e-3, 0.12: 9e-3}
 
@@ -207,7 +207,7 @@ class StabilityLimit:
         Largest relative difference of the final ISE between the master and the
         monolithic loop at the stable end of the bracket.
     expected : float or None
-        The model document's estimate (s), for the ideal coupling only.
+        The estimate of docs/model.md (s), for the ideal coupling only.
     note : str
     """
 
@@ -460,7 +460,7 @@ POINT_COLUMNS = ("coupling", "rho", "step_size_ms", "path", "role", "completed",
                  "ise1", "ise2", "max_abs_e1_after_settle", "max_abs_e2_after_settle", "rms_e1", "rms_e2",
                  "peak_abs_u1", "peak_abs_u2", "wall_time_s")
 LIMIT_COLUMNS = ("coupling", "rho", "largest_stable_ms", "smallest_unstable_ms", "decided_by", "confirmed_by_master",
-                 "ise_agreement_master_vs_monolithic", "notes_md_estimate_ms", "note")
+                 "ise_agreement_master_vs_monolithic", "estimated_limit_ms", "note")
 
 
 def _csv(columns, rows) -> bytes:
@@ -524,7 +524,7 @@ def _write_md(path: Path, points, limits, *, settings, order, wall_time, command
              f"{wall_time:.1f} s.", "",
              "## Largest stable communication step", "",
              "| coupling | rho | largest stable h (ms) | smallest unstable h (ms) | decided by | confirmed by the master "
-             "| ISE agreement master vs monolithic | model document estimate (ms) | note |",
+             "| ISE agreement master vs monolithic | estimate (ms), docs/model.md | note |",
              "|---|---:|---:|---:|---|---|---:|---:|---|"]
     for key in sorted(limits):
         limit = limits[key]
