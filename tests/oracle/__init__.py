@@ -1,6 +1,6 @@
 """A second, deliberately plain implementation of the plant, the RNFC step and their closed loop.
 
-The oracle is written from the equations as the model document states them, not from
+The oracle is written from the equations as the model document (docs/model.md) states them, not from
 :mod:`fmu_src`: it imports nothing from the project, takes its parameters as plain numbers,
 evaluates the fuzzy system rule by rule ((7)-(10)), the 2 x 2 algebra of (11)-(17) by
 explicit formulas, the laws (26)-(28) and the projection entry by entry, and RK4 written

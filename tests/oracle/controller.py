@@ -4,7 +4,7 @@ Nothing is shared with :mod:`fmu_src.rnfc` or :mod:`fmu_src.fuzzy`: no Kronecker
 no matrices, no BLAS.  The fuzzy system is evaluated rule by rule, the 2 x 2 algebra of
 (11)-(17) by explicit formulas, the laws (26)-(28) and the projection entry by entry.
 
-Conventions (those of the model document):
+Conventions (those of the model document (docs/model.md)):
 
 * x = [q1, dq1, q2, dq2] is the fuzzy input; e = yd - y, so e = [yd1 - q1, yd1' - dq1,
   yd2 - q2, yd2' - dq2];

@@ -1,4 +1,4 @@
-"""The oracle's pendulum: the equations of section 6 as printed in the model document, and RK4.
+"""The oracle's pendulum: the equations of section 6 as printed in the model document (docs/model.md), and RK4.
 
 Everything is scalar Python arithmetic on the formulas themselves; nothing is shared
 with :mod:`fmu_src.pendulum` (not even the grouping of the terms).  With c_i = cos q_i,
