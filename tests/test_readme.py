@@ -1,4 +1,4 @@
-"""The README stays true: its quick-start commands are what CI runs, its variable tables are the FMUs'."""
+"""The README stays a first-hour guide: its quick-start commands are what CI runs, it is short and has contents."""
 from __future__ import annotations
 
 import re
@@ -27,13 +27,9 @@ def test_ci_runs_the_readme_install_and_test_commands():
     assert any(line.strip() == test for line in ci)
 
 
-@pytest.mark.fmu
-def test_variable_tables_match_the_fmus(built_fmus):
-    from cosim.fmus.docs import variable_table
-
-    for name, path in built_fmus.items():
-        heading = f"#### {name}\n\n"
-        assert heading in README, name
-        documented = README.split(heading, 1)[1].split("\n\n", 1)[0].strip()
-        assert documented == variable_table(path), f"README table of {name} is stale: " \
-            "regenerate it with python -m cosim.fmus.docs build/fmus/*.fmu"
+def test_readme_is_short_and_its_contents_list_every_section():
+    assert len(README.encode("utf-8")) <= 16_000, "the README is a first-hour guide: move reference material to docs/"
+    contents = README.split("## Contents", 1)[1].split("\n## ", 1)[0]
+    sections = [line[3:] for line in README.splitlines() if line.startswith("## ") and line != "## Contents"]
+    for section in sections:
+        assert f"[{section}](#" in contents, section
