@@ -139,6 +139,10 @@ def _method(args: argparse.Namespace):
 def main(args: argparse.Namespace) -> int:
     """Run the validation; return 0 (pass), 1 (fail); usage errors raise (exit 2)."""
     method = _method(args)
+    if args.plot is not None:
+        from ._options import prepare_output_dir
+
+        prepare_output_dir(args.plot, "--plot")  # a bad folder is found before the comparison
     report = validate_files(args.result, args.reference, method=method,
                             variables=args.variables, prefix=args.prefix)
     if report.alignment == "interpolated":

@@ -335,7 +335,7 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     from . import figures, summary
 
     check_paper_settings(settings)
-    check_paper_config(settings.config)
+    config_path = check_paper_config(settings.config)
     started = time.perf_counter()
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     fmu_paths = ensure_fmus(settings.fmu_dir)
@@ -350,6 +350,7 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     manifest_path = out / "manifest.json"
     header = {"command": list(command) if command is not None else None, "rnfc_cosim": __version__,
               "started_at": started_at, "settings": _settings_dict(settings),
+              "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
     _write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
 

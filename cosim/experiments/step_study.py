@@ -333,7 +333,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
     from . import figures
 
     check_step_study_settings(settings)
-    check_paper_config(settings.config)
+    config_path = check_paper_config(settings.config)
     started = time.perf_counter()
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     fmu_paths = ensure_fmus(settings.fmu_dir)
@@ -343,6 +343,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
     header = {"command": list(command) if command is not None else None, "rnfc_cosim": __version__,
               "started_at": started_at,
               "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()},
+              "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
     _write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
     try:

@@ -1,0 +1,250 @@
+"""The command line's contract, for every command.
+
+* exit status 0 success, 1 simulation/validation failure or Ctrl-C, 2 bad usage,
+  configuration or path;
+* one line on stderr, never a traceback;
+* a bad output path (a file, a read-only folder) is exit 2 before anything is built or run;
+* Ctrl-C in ``paper``: exit 1, ``"status": "interrupted"`` in its manifest, finished runs kept;
+* the library prints nothing when the caller has not configured logging.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_TOML = ROOT / "experiments" / "paper.toml"
+
+
+def _default_sigint():
+    """preexec_fn: SIGINT back to the default (a shell's background job starts children ignoring it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _cli(args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cosim.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout)
+
+
+def _one_line(stderr: str) -> str:
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{stderr}"
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def readonly_dir(tmp_path_factory) -> Path:
+    """A folder nothing can be written into, also for root (who ignores permission bits).
+
+    As a normal user, a folder with mode 0o555; as root, a path under /sys, where even root
+    may not create entries.
+    """
+    if os.geteuid() != 0:
+        folder = tmp_path_factory.mktemp("readonly")
+        folder.chmod(0o555)
+        return folder / "out"
+    folder = Path("/sys/rnfc-cosim-readonly-test")
+    with pytest.raises(OSError):
+        folder.mkdir()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def paper_config(built_fmus, tmp_path_factory) -> Path:
+    """experiments/paper.toml with the FMU paths of the session's freshly built FMUs."""
+    text = PAPER_TOML.read_text(encoding="utf-8")
+    text = text.replace('"../build/fmus/PendulumPlant.fmu"', json.dumps(str(built_fmus["PendulumPlant"])))
+    text = text.replace('"../build/fmus/RNFCController.fmu"', json.dumps(str(built_fmus["RNFCController"])))
+    path = tmp_path_factory.mktemp("config") / "paper.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def traces(tmp_path_factory) -> tuple[Path, Path]:
+    folder = tmp_path_factory.mktemp("traces")
+    (folder / "result.csv").write_text("time,plant.q1\n0,0\n1,2\n", encoding="utf-8")
+    (folder / "ref.csv").write_text('"time","q1"\n0,0\n1,1\n', encoding="utf-8")
+    return folder / "result.csv", folder / "ref.csv"
+
+
+def _commands(where: Path, config: Path, fmu_dir: Path, traces) -> dict[str, list]:
+    """Each command with `where` as its output path (the parts that need no FMUs are short)."""
+    result, reference = traces
+    short = ["--stop-time", "0.5", "--settle-time", "0.1"]
+    return {
+        "build": ["build", "--out", where],
+        "run": ["run", config, "--stop-time", "0.01", "--out", where],
+        "export-ssp": ["export-ssp", config, where / "paper.ssp" if where.is_dir() else where],
+        "validate": ["validate", result, reference, "--plot", where],
+        "reference": ["reference", "--cases", "PlantChirp", "--out", where],
+        "paper": ["paper", "--out", where, "--fmu-dir", fmu_dir, *short, "--rho", "0.12", "0.04",
+                  "--extra-rho", "--no-ablation", "--jobs", "1"],
+        "step-study": ["step-study", "--out", where, "--fmu-dir", fmu_dir, "--rho", "0.12", "--steps", "10",
+                       *short, "--no-bisect", "--jobs", "1"],
+    }
+
+
+COMMANDS = ("build", "run", "export-ssp", "validate", "reference", "paper", "step-study")
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("command", COMMANDS)
+def test_an_output_path_that_is_a_file_is_exit_2_with_one_line(command, tmp_path, paper_config, built_fmus,
+                                                               traces):
+    a_file = tmp_path / "taken"
+    a_file.write_text("not a folder\n")
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    args = _commands(a_file, paper_config, fmu_dir, traces)[command]
+    if command == "export-ssp":  # its output is a file: a folder in its place is the mistake
+        args = ["export-ssp", paper_config, tmp_path]
+    done = _cli(args, cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    line = _one_line(done.stderr)
+    assert line.startswith(f"rnfc-cosim {command}: error: ") and "is a f" in line, line
+    assert a_file.read_text() == "not a folder\n"
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_read_only_output_folder_is_exit_2_with_one_line(command, tmp_path, readonly_dir, paper_config,
+                                                           built_fmus, traces):
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    args = _commands(readonly_dir, paper_config, fmu_dir, traces)[command]
+    if command == "export-ssp":
+        args = ["export-ssp", paper_config, readonly_dir / "paper.ssp"]
+    done = _cli(args, cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    line = _one_line(done.stderr)
+    assert line.startswith(f"rnfc-cosim {command}: error: ") and "cannot write there" in line, line
+    assert str(readonly_dir) in line
+
+
+@pytest.mark.fmu
+def test_each_command_says_in_one_line_what_it_wrote(tmp_path, paper_config, built_fmus):
+    out = tmp_path / "run"
+    done = _cli(["run", paper_config, "--stop-time", "0.01", "--out", out], cwd=tmp_path)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout.count("\n") == 1, done.stdout
+    assert done.stdout.startswith(f"rnfc-cosim run: wrote {out / 'result.csv'} and {out / 'run.json'} (20 steps"), \
+        done.stdout
+    assert (out / "result.csv").is_file()
+    done = _cli(["export-ssp", paper_config, tmp_path / "paper.ssp"], cwd=tmp_path)
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.startswith(f"rnfc-cosim export-ssp: wrote {tmp_path / 'paper.ssp'} (2 components")
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    done = _cli(["build", "--out", fmu_dir], cwd=tmp_path)
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.strip() == (f"rnfc-cosim build: {fmu_dir / 'PendulumPlant.fmu'} up to date, skipped; "
+                                   f"{fmu_dir / 'RNFCController.fmu'} up to date, skipped")
+
+
+@pytest.mark.fmu
+def test_a_failed_run_is_one_line_with_the_time_rounded_to_the_step(tmp_path, paper_config):
+    # h = 2 ms is beyond the stability limit at rho = 0.04 (about 1 ms): the plant FMU discards a step
+    done = _cli(["run", paper_config, "--step-size", "0.002", "--output-interval", "0.002", "--stop-time", "1",
+                 "--out", tmp_path / "failed"], cwd=tmp_path)
+    assert done.returncode == 1
+    line = _one_line(done.stderr)
+    assert line.startswith("rnfc-cosim run: simulation failed: instance 'plant', t = "), line
+    assert "fmi2DoStep returned discard" in line and "diverged" in line and "partial results" in line
+    assert line.count("diverged") == 1  # the FMU's message once, not again as a log line
+    assert "00000" not in line and "99999" not in line, line  # no 0.059999999999999998
+    run = json.loads((tmp_path / "failed" / "run.json").read_text())
+    assert run["partial"] is True and "[DISCARD]" in json.dumps(run["error"])  # the full log is kept
+
+
+def test_ctrl_c_and_unexpected_errors_in_any_command_are_one_line(monkeypatch, capsys):
+    from cosim import cli
+    from cosim.commands import build
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "main", interrupted)
+    assert cli.main(["build"]) == 1
+    assert capsys.readouterr().err == "rnfc-cosim build: interrupted\n"
+
+    def broken(args):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(build, "main", broken)
+    assert cli.main(["build"]) == 1
+    assert capsys.readouterr().err == ("rnfc-cosim build: internal error: ZeroDivisionError: a bug "
+                                       "(-vv shows the traceback)\n")
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["-vv", "build"])
+
+
+def test_a_missing_config_is_exit_2_before_anything_is_built(tmp_path):
+    done = _cli(["paper", "--config", tmp_path / "nope.toml", "--out", tmp_path / "out", "--fmu-dir",
+                 tmp_path / "fmus"], cwd=tmp_path)
+    assert done.returncode == 2
+    line = _one_line(done.stderr)
+    assert "nope.toml" in line and "does not exist" in line
+    assert not (tmp_path / "fmus").exists() and not (tmp_path / "out").exists()
+
+
+@pytest.mark.fmu
+def test_ctrl_c_in_paper(built_fmus, tmp_path):
+    """Like test_master_run.test_ctrl_c_on_the_command_line: SIGINT after the first run came back."""
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    out = tmp_path / "paper"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "cosim.cli", "-v", "paper", "--out", str(out), "--fmu-dir", str(fmu_dir),
+         "--stop-time", "3", "--settle-time", "1", "--jobs", "1"],  # 9 runs, one at a time
+        stderr=subprocess.PIPE, text=True, cwd=tmp_path, preexec_fn=_default_sigint)
+    seen = []
+    for line in process.stderr:  # -v: the parent logs each run that comes back
+        seen.append(line)
+        if ": completed in " in line:
+            break
+    process.send_signal(signal.SIGINT)
+    rest = process.communicate(timeout=120)[1]
+    err = "".join(seen) + rest
+    assert process.returncode == 1, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("rnfc-cosim paper: interrupted;"), err
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["interrupted"] is True
+    assert manifest["completed"] is False and manifest["partial"] is True
+    statuses = {case["name"]: case["status"] for case in manifest["cases"]}
+    assert statuses["rho_0.04"] == "completed", statuses  # the first case had come back
+    assert "not run" in statuses.values(), statuses
+    finished = [name for name, status in statuses.items() if status != "not run"]
+    for name in finished:  # what was finished stays written
+        assert (out / "traces" / f"{name}.npz").is_file(), name
+        assert manifest["files"][f"trace:{name}"] == f"traces/{name}.npz"
+    assert not (out / "summary.md").exists()  # no summary of an interrupted job
+
+
+_SIMULATE_QUIETLY = """
+import logging, sys
+import cosim
+if sys.argv[4] == "configured":
+    logging.basicConfig(level=logging.WARNING)
+system = cosim.load_system(sys.argv[1], fmu_paths={"plant": sys.argv[2], "controller": sys.argv[3]})
+result = cosim.simulate(system.replace(step_size=0.002, output_interval=None, stop_time=1.0))
+assert not result.completed and result.error is not None  # the plant discarded a step
+"""
+
+
+@pytest.mark.fmu
+def test_simulate_prints_nothing_when_logging_is_not_configured(built_fmus, tmp_path):
+    args = [sys.executable, "-c", _SIMULATE_QUIETLY, str(PAPER_TOML), str(built_fmus["PendulumPlant"]),
+            str(built_fmus["RNFCController"])]
+    quiet = subprocess.run([*args, "default"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert quiet.returncode == 0, quiet.stderr
+    assert quiet.stdout == "" and quiet.stderr == ""
+    # the same failure with logging configured by the caller: the FMU's message reaches it
+    loud = subprocess.run([*args, "configured"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert loud.returncode == 0, loud.stderr
+    assert "[DISCARD]" in loud.stderr and "cosim.fmu.plant" in loud.stderr
