@@ -264,3 +264,47 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
         assert (coupling, "master", "grid") in paths and (coupling, "master", "confirmation") in paths
         assert (coupling, "monolithic sampled loop", "bisection") in paths
     assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)
+
+
+# ----------------------------------------------------------------------------- partial summaries (no FMUs)
+
+def _summary(name: str, group: str, rho: float, *, completed: bool, error: float, stopped_at: float = 20.0):
+    """A CaseSummary with made-up numbers: |e| after the settle time `error` on both joints."""
+    from cosim.experiments.metrics import JointMetrics
+    from cosim.experiments.paper import CaseSummary
+    from cosim.experiments.runner import Case, CaseRun
+
+    times = np.linspace(0.0, stopped_at, 5)
+    data = np.zeros(len(times), dtype=[(n, float) for n in ("time", "controller.qd1", "controller.qd2",
+                                                              "controller.phi_norm", "controller.theta_norm")])
+    data["time"], data["controller.qd1"], data["controller.qd2"] = times, 0.2, 0.3
+    case = Case(name=name, label=name.replace("_", " = "), group=group, parameters=(("controller.rho", rho),))
+    run = CaseRun(case=case, data=data, completed=completed, wall_time=1.0, manifest={},
+                  error="" if completed else "instance 'plant', t = 0.06 s: fmi2DoStep returned discard: the "
+                                             "FMU reported a failure\n  FMU log:\n    [DISCARD] diverged")
+    joints = tuple(JointMetrics(joint=j, ise=rho * j, max_abs_error_after_settle=error, rms_error=error,
+                                peak_abs_u=1.0) for j in (1, 2))
+    parameters = {"rho": rho, "lambda": 0.5, "adaptation": True, "mf_count": 5, "mf_span": 0.4, "mf_width": 1.0,
+                  "disturbance": True}
+    return CaseSummary(run=run, parameters=parameters, joints=joints, ise_at_settle=(0.0, 0.0))
+
+
+def test_verdicts_come_from_completed_runs_only_and_name_the_failed_run():
+    from cosim.experiments.summary import ablation_findings, claims
+
+    complete = [_summary("rho_0.04", "rho", 0.04, completed=True, error=0.001),
+                _summary("rho_0.12", "rho", 0.12, completed=True, error=0.009)]
+    extra_failed = _summary("rho_0.15", "extra", 0.15, completed=False, error=1e-6, stopped_at=0.06)
+    sentences = claims(complete + [extra_failed])
+    assert [s.split("**")[1] for s in sentences] == ["Reproduced", "Reproduced", "Reproduced", "Not evaluated"]
+    assert "rho_0.15 (failed at t = 0.06 s)" in sentences[3]
+    # a failed figure level: nothing about the levels is claimed, each sentence names the run
+    failed_level = _summary("rho_0.04", "rho", 0.04, completed=False, error=1e-6, stopped_at=0.06)
+    sentences = claims([failed_level, complete[1]])
+    assert [s.split("**")[1] for s in sentences] == ["Not evaluated"] * 3 + ["Not tested"]
+    assert all("rho_0.04 (failed at t = 0.06 s)" in s for s in sentences[:3])
+    assert not any(word in " ".join(sentences) for word in ("nan", "n/a", "Reproduced"))
+    # an ablation case against a failed baseline is not evaluated either
+    ablation = _summary("adaptation_off_rho_0.04", "ablation", 0.04, completed=True, error=0.001)
+    (finding,) = ablation_findings([failed_level, ablation])
+    assert finding.endswith("not evaluated, rho_0.04 (failed at t = 0.06 s).")
