@@ -3,8 +3,10 @@
 Builds the FMUs if they are missing or stale, co-simulates rho = 0.04, 0.08, 0.12 (and
 0.15, and the ablation cases), and writes fig4_q1.png, fig5_q2.png, fig6_ise.png,
 summary.md, summary.csv, conditioning.csv, traces/*.npz and manifest.json.
-Exit status: 0 when every run completed, 1 when one did not (its files are written and
-marked partial), 2 for bad options.
+Exit status: 0 when every run completed; 1 when one did not (its files are written and
+marked partial) or after Ctrl-C (the finished runs' traces and a manifest saying
+"interrupted" are written); 2 for bad options, configuration or path, found before
+anything is built or written.
 """
 from __future__ import annotations
 

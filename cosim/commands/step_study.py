@@ -2,7 +2,9 @@
 
 Writes step_study.png, step_study.md, step_study.csv (every run), limits.csv and
 manifest.json.  Exit status: 0 when the study ran (unstable steps are findings, not
-failures), 1 when it could not run, 2 for bad options.
+failures, logged at INFO), 1 when it could not run or after Ctrl-C (manifest.json says
+"interrupted"; step_study.csv holds the runs that came back), 2 for bad options,
+configuration or path.
 """
 from __future__ import annotations
 
