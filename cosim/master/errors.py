@@ -107,9 +107,9 @@ def failure_summary(message: str) -> str:
     reasons = [line.strip().split("] ", 1)[-1] for line in lines[1:]
                if line.strip().startswith(("[DISCARD]", "[ERROR]", "[FATAL]"))]
     head = lines[0]
-    if reasons:
-        category, sep, rest = reasons[-1].partition(": ")
-        reason = rest if sep and category.startswith("logStatus") else reasons[-1]  # pythonfmu's category
+    if reasons:  # the first is the cause; later ones are wrappers reporting it (pythonfmu's "Fatal py exception")
+        category, sep, rest = reasons[0].partition(": ")
+        reason = rest if sep and category.startswith("logStatus") else reasons[0]  # pythonfmu's category
         head = head.replace(": the FMU reported a failure", "") + ": " + reason
     return head
 
