@@ -229,7 +229,7 @@ def test_paper_failed_case_is_reported_and_marked_partial(built_fmus, tmp_path):
     claims = text.split("## Claims of section 6")[1].split("##")[0]
     # no verdict from a failed run: the three claims that need every level are not evaluated
     assert claims.count("**Not evaluated**") == 3 and "Reproduced" not in claims, claims
-    assert claims.count("rho_0.04 (failed at t = ") == 3
+    assert claims.count("rho_0.04 failed at t = ") == 3
     assert "| FAILED at t = " in text
     _png_size(out / "fig4_q1.png")
 
@@ -297,14 +297,14 @@ def test_verdicts_come_from_completed_runs_only_and_name_the_failed_run():
     extra_failed = _summary("rho_0.15", "extra", 0.15, completed=False, error=1e-6, stopped_at=0.06)
     sentences = claims(complete + [extra_failed])
     assert [s.split("**")[1] for s in sentences] == ["Reproduced", "Reproduced", "Reproduced", "Not evaluated"]
-    assert "rho_0.15 (failed at t = 0.06 s)" in sentences[3]
+    assert "rho_0.15 failed at t = 0.06 s." in sentences[3]
     # a failed figure level: nothing about the levels is claimed, each sentence names the run
     failed_level = _summary("rho_0.04", "rho", 0.04, completed=False, error=1e-6, stopped_at=0.06)
     sentences = claims([failed_level, complete[1]])
     assert [s.split("**")[1] for s in sentences] == ["Not evaluated"] * 3 + ["Not tested"]
-    assert all("rho_0.04 (failed at t = 0.06 s)" in s for s in sentences[:3])
+    assert all(s.endswith("and rho_0.04 failed at t = 0.06 s.") for s in sentences[:3])
     assert not any(word in " ".join(sentences) for word in ("nan", "n/a", "Reproduced"))
     # an ablation case against a failed baseline is not evaluated either
     ablation = _summary("adaptation_off_rho_0.04", "ablation", 0.04, completed=True, error=0.001)
     (finding,) = ablation_findings([failed_level, ablation])
-    assert finding.endswith("not evaluated, rho_0.04 (failed at t = 0.06 s).")
+    assert finding.endswith(": not evaluated: rho_0.04 failed at t = 0.06 s.")

@@ -131,8 +131,9 @@ def _fmt(value: float, digits: int = 3) -> str:
 
 
 def _failed_text(runs) -> str:
-    return ", ".join(f"{run.case.name} (failed at t = {_final(run, 'time'):.6g} s)" if len(run.data)
-                     else f"{run.case.name} (failed before the first sample)" for run in runs)
+    """``rho_0.04 failed at t = 0.06 s, ...``: the runs a verdict would need, named as failed."""
+    return ", ".join(f"{run.case.name} failed at t = {_final(run, 'time'):.6g} s" if len(run.data)
+                     else f"{run.case.name} failed before the first sample" for run in runs)
 
 
 def claims(summaries: Sequence) -> list[str]:
@@ -160,7 +161,7 @@ def claims(summaries: Sequence) -> list[str]:
         larger = [s for s in extra_levels if s.parameters["rho"] > figure_levels[-1].parameters["rho"]]
         if larger:
             sentences.append(f"**Not evaluated** (poor H-infinity tracking at large rho, e.g. 0.15): it compares "
-                             f"with the smallest rho, and {_failed_text(failed)}.")
+                             f"with the figures' levels, and {_failed_text(failed)}.")
         else:
             sentences.append("**Not tested** (poor tracking at large rho, e.g. 0.15): no rho above the "
                              "figures' levels was run (use --extra-rho 0.15).")
@@ -282,7 +283,7 @@ def ablation_findings(summaries: Sequence) -> list[str]:
             continue
         if not (s.run.completed and baseline.run.completed):
             failed = [r for r in (s.run, baseline.run) if not r.completed]
-            findings.append(f"{s.run.case.label}: not evaluated, {_failed_text(failed)}.")
+            findings.append(f"{s.run.case.label}: not evaluated: {_failed_text(failed)}.")
             continue
         changes = []
         for metric in ("ise_after", "max_abs_error_after_settle"):
