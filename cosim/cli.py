@@ -52,8 +52,7 @@ class _FailureQuoted(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         if not record.name.startswith("cosim.fmu."):
             return True
-        return not str(record.msg % record.args if record.args else record.msg).startswith(
-            ("[DISCARD]", "[ERROR]", "[FATAL]"))
+        return not record.getMessage().startswith(("[DISCARD]", "[ERROR]", "[FATAL]"))
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -1,7 +1,7 @@
-"""The README's variable tables, generated from an FMU's modelDescription.
+"""The variable tables of docs/fmu-variables.md, generated from an FMU's modelDescription.
 
 Run ``python -m cosim.fmus.docs build/fmus/PendulumPlant.fmu build/fmus/RNFCController.fmu``
-to print them; ``tests/test_readme.py`` checks that the README carries exactly these tables.
+to print them; ``tests/test_docs.py`` checks that docs/fmu-variables.md carries exactly these tables.
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     paths = sys.argv[1:] if argv is None else argv
     for path in paths:
         name = read_model_description(str(path)).coSimulation.modelIdentifier
-        print(f"#### {name}\n\n{variable_table(path)}\n")
+        print(f"### {name}\n\n{variable_table(path)}\n")
     return 0
 
 

@@ -1,6 +1,6 @@
 """Reading a TOML system description into a checked :class:`~cosim.master.description.SystemDescription`.
 
-The file format is documented in the README ("The TOML format").  Every problem is a
+The file format is documented in docs/toml-format.md.  Every problem is a
 :class:`~cosim.master.errors.ConfigError` naming the file, the key and the rule.
 """
 from __future__ import annotations
@@ -63,7 +63,7 @@ def _expect(value: Any, kind: type | tuple[type, ...], *, what: str, source: str
 def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
                      source: str | None = None,
                      fmu_paths: Mapping[str, str | os.PathLike] | None = None) -> SystemDescription:
-    """Build a SystemDescription from parsed TOML data (the format is in the README, "The TOML format").
+    """Build a SystemDescription from parsed TOML data (the format is in docs/toml-format.md).
 
     Parameters
     ----------
