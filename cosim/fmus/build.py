@@ -8,16 +8,22 @@ Each FMU bundles
 * a one-class slave module under a unique name ``rnfc_<kind>_<hash8>.py`` that subclasses
   the adapter's class;
 * ``resources/build-info.json``: the source hash, the project and pythonfmu versions and
-  the GUID (also in the modelDescription: ``guid``, ``version``, ``generationTool``).
+  the GUID (also in the modelDescription: ``guid``, ``version``, ``generationTool``);
+* a linux64 binary of our own, ``fmu_launcher/launcher.c`` compiled with the system C compiler
+  (``cc``), with pythonfmu's wrapper next to it as ``<model>_pythonfmu.so``: in a Python host
+  the launcher forwards every call to that wrapper, in any other host it runs the model in a
+  worker process (``resources/rnfc_fmu_worker.py``, a copy of ``fmu_launcher/worker.py``) with
+  the interpreter named in ``resources/worker-python.txt``. pythonfmu's win64 binary is kept.
 
 All FMUs in one process share ``sys.modules``; the unique names keep two FMUs, or two
 versions of one FMU, from silently running each other's code, and the slave checks at
 instantiate that the code it runs is its own bundle's.
 
-The source hash covers every file that goes into the FMU plus this module, the project
-version and the pythonfmu version. A build whose hash matches the FMU already in the
+The source hash covers every file that goes into the FMU (the launcher's C sources and the
+worker included) plus this module, the project version and the pythonfmu version. A build whose hash matches the FMU already in the
 output folder is skipped; pythonfmu's own GUIDs change on every build, so the FMU file
-itself is never compared.
+itself is never compared. The worker interpreter is not part of the hash (it is no source),
+but a build with another interpreter is not skipped.
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ import logging
 import os
 import re
 import shutil
+import subprocess
 import sys
 import tempfile
 import uuid
@@ -37,7 +44,8 @@ from pathlib import Path
 
 from .. import __version__
 
-__all__ = ["FmuSpec", "FMU_SPECS", "build_fmus", "build_fmu", "source_hash", "read_build_info"]
+__all__ = ["FmuSpec", "FMU_SPECS", "build_fmus", "build_fmu", "source_hash", "read_build_info",
+           "compile_launcher", "check_worker_python"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +53,13 @@ BUILD_INFO_FILE = "build-info.json"
 _BUILD_INFO_LINE = re.compile(r"^BUILD_INFO = None\s*$", re.MULTILINE)
 _SHARED_PACKAGE = "fmu_common"
 _SHARED_MODULE = "fmi_base"
+#: the launcher's files, in fmu_launcher/ (all of them go into the source hash)
+_LAUNCHER_SOURCES = ("launcher.c", "protocol.h", "fmi2_types.h", "worker.py")
+#: names inside the FMU (fmu_launcher/launcher.c looks for them)
+WORKER_SCRIPT = "rnfc_fmu_worker.py"
+WORKER_PYTHON_FILE = "worker-python.txt"
+#: what the worker imports besides the standard library (fmu_launcher/worker.py checks the same)
+_WORKER_MODULES = ("numpy", "scipy", "scipy.integrate", "pythonfmu")
 
 
 @dataclass(frozen=True)
@@ -101,6 +116,9 @@ def _sources(spec: FmuSpec) -> dict[str, Path]:
     files[f"{spec.adapter_package}/{spec.adapter_module}"] = (
         _package_dir(spec.adapter_package) / spec.adapter_module
     )
+    launcher = _package_dir("fmu_launcher")
+    for name in _LAUNCHER_SOURCES:
+        files[f"fmu_launcher/{name}"] = launcher / name
     files["cosim/fmus/build.py"] = Path(__file__).resolve()
     return files
 
@@ -167,13 +185,82 @@ def _generate_slave(adapter_source: str, *, package: str, adapter_package: str, 
     return text
 
 
+def compile_launcher(out_file: Path) -> Path:
+    """Compile ``fmu_launcher/launcher.c`` into the shared library `out_file` with ``cc``.
+
+    Raises
+    ------
+    RuntimeError
+        No C compiler on PATH (Debian: ``apt-get install gcc``), or the compilation failed.
+    """
+    compiler = shutil.which(os.environ.get("CC") or "cc")
+    if compiler is None:
+        raise RuntimeError(
+            "no C compiler: 'cc' is not on PATH; the FMUs' linux64 launcher needs one "
+            "(Debian/Ubuntu: apt-get install gcc)"
+        )
+    source = _package_dir("fmu_launcher") / "launcher.c"
+    command = [compiler, "-std=c11", "-O2", "-Wall", "-fPIC", "-shared", "-fvisibility=hidden",
+               # no undefined symbols: the launcher must never need libpython from the host
+               "-Wl,--no-undefined", "-o", str(out_file), str(source), "-ldl", "-lpthread"]
+    try:
+        completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise RuntimeError(f"compiling {source.name} with {compiler} failed: {exc}") from None
+    if completed.returncode != 0:
+        detail = " ".join(completed.stderr.split())[:500]
+        raise RuntimeError(f"compiling {source.name} with {compiler} failed (exit {completed.returncode}): {detail}")
+    return out_file
+
+
+def check_worker_python(python: str | os.PathLike) -> str:
+    """The absolute path of `python` if it can run the FMUs' worker, else RuntimeError.
+
+    The path is made absolute but symbolic links are kept: a virtual environment's
+    ``bin/python`` is a link, and resolving it would leave the environment.
+    """
+    path = os.path.abspath(os.fspath(python))
+    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
+        raise RuntimeError(f"--python {python}: no executable file there")
+    probe = ("import sys; assert sys.version_info >= (3, 10), 'Python >= 3.10 needed, this is ' + sys.version; "
+             + "; ".join(f"import {name}" for name in _WORKER_MODULES))
+    try:
+        completed = subprocess.run([path, "-c", probe], capture_output=True, text=True, timeout=300)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise RuntimeError(f"--python {python}: cannot run it: {exc}") from None
+    if completed.returncode != 0:
+        lines = completed.stderr.strip().splitlines() or [f"exit status {completed.returncode}"]
+        raise RuntimeError(f"--python {python} cannot run the FMUs' worker "
+                           f"(it needs numpy, scipy and pythonfmu): {lines[-1]}")
+    return path
+
+
+def _add_launcher(fmu: Path, *, model: str, launcher: Path, python: str) -> None:
+    """Rewrite the zip `fmu`: pythonfmu's linux64 wrapper becomes ``<model>_pythonfmu.so``,
+    the launcher takes its place, and the worker and its interpreter go into resources."""
+    binary = f"binaries/linux64/{model}.so"
+    rewritten = fmu.with_name(fmu.name + ".tmp")
+    with zipfile.ZipFile(fmu) as source, zipfile.ZipFile(rewritten, "w", zipfile.ZIP_DEFLATED) as target:
+        names = source.namelist()
+        if binary not in names:
+            raise RuntimeError(f"pythonfmu wrote no {binary} into {fmu.name}")
+        for name in names:
+            data = source.read(name)
+            target.writestr(f"binaries/linux64/{model}_pythonfmu.so" if name == binary else name, data)
+        target.write(launcher, binary)
+        target.write(_package_dir("fmu_launcher") / "worker.py", f"resources/{WORKER_SCRIPT}")
+        target.writestr(f"resources/{WORKER_PYTHON_FILE}", python + "\n")
+    os.replace(rewritten, fmu)
+
+
 def _forget_modules(*names: str) -> None:
     for key in list(sys.modules):
         if any(key == name or key.startswith(name + ".") for name in names):
             del sys.modules[key]
 
 
-def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
+def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False, python: str | None = None,
+              launcher: Path | None = None) -> Path:
     """Build one FMU into ``out_dir/<model>.fmu`` unless an identical build is there.
 
     Parameters
@@ -183,6 +270,11 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
         Output folder (created if missing).
     force : bool
         Rebuild even when the source hash is unchanged.
+    python : str, optional
+        Absolute path of the interpreter the FMU's worker process runs in hosts that are
+        not Python (default: ``sys.executable``; see `check_worker_python`).
+    launcher : Path, optional
+        An already compiled launcher (`compile_launcher`); compiled here when None.
 
     Returns
     -------
@@ -195,9 +287,11 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / f"{spec.model}.fmu"
     digest, files = source_hash(spec)
+    python = python if python is not None else os.path.abspath(sys.executable)
     if not force and target.exists():
         existing = read_build_info(target)
-        if existing is not None and existing.get("source_hash") == digest:
+        if (existing is not None and existing.get("source_hash") == digest
+                and existing.get("worker_python") == python):
             logger.info("%s is up to date (source sha256 %s)", target, digest[:12])
             return target
 
@@ -243,8 +337,11 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
             encoding="utf-8",
         )
         (staging / BUILD_INFO_FILE).write_text(
-            json.dumps({**info, "files": files}, indent=2, sort_keys=True) + "\n", encoding="utf-8"
+            json.dumps({**info, "files": files, "worker_python": python}, indent=2, sort_keys=True) + "\n",
+            encoding="utf-8",
         )
+        if launcher is None:
+            launcher = compile_launcher(staging / "launcher.so")
         built_dir = staging / "out"
         saved_path = list(sys.path)
         try:
@@ -260,12 +357,13 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False) -> Path:
             # neither may leak into an importing process (e.g. one that then loads the FMU)
             sys.path[:] = saved_path
             _forget_modules(module, package)
+        _add_launcher(Path(built), model=spec.model, launcher=launcher, python=python)
         os.replace(built, target)
     logger.info("built %s (source sha256 %s)", target, digest[:12])
     return target
 
 
-def build_fmus(out_dir, *, force: bool = False) -> dict[str, Path]:
+def build_fmus(out_dir, *, force: bool = False, python: str | os.PathLike | None = None) -> dict[str, Path]:
     """Build both FMUs; skip each whose source hash matches the FMU already there.
 
     Parameters
@@ -274,10 +372,14 @@ def build_fmus(out_dir, *, force: bool = False) -> dict[str, Path]:
         Output folder, created if missing.
     force : bool
         Rebuild even when nothing changed.
+    python : str or Path, optional
+        The interpreter of the FMUs' worker process (default: this one, ``sys.executable``);
+        checked with `check_worker_python`.
 
     Returns
     -------
     dict
         ``{"PendulumPlant": Path, "RNFCController": Path}``.
     """
-    return {spec.model: build_fmu(spec, Path(out_dir), force=force) for spec in FMU_SPECS}
+    interpreter = check_worker_python(python) if python is not None else os.path.abspath(sys.executable)
+    return {spec.model: build_fmu(spec, Path(out_dir), force=force, python=interpreter) for spec in FMU_SPECS}
