@@ -1,0 +1,349 @@
+/* A minimal native FMI 2.0 co-simulation host for the tests: dlopen plus the fmi2 functions, no libpython. */
+/*
+ * Usage: host CONFIG MODE [ARG...]
+ *
+ * CONFIG lines (written by tests/test_native_host.py from the modelDescriptions):
+ *     fmu NAME UNZIP_DIR MODEL_IDENTIFIER GUID
+ *     real NAME VR VALUE          start value, set in initialization mode (also: int, bool)
+ *     connect FROM_NAME VR TO_NAME VR
+ *     record NAME VR              printed after every step
+ *     step H N                    communication step size and number of steps
+ *
+ * MODES
+ * Initialization: setupExperiment, enterInitializationMode, the start values, then values moved
+ * along the connections until they settle, exitInitializationMode.
+ *
+ *     run                  Jacobi: every step reads all connected outputs, sets all inputs, steps
+ *                          every instance; prints "t v..." (%.17g) after each step
+ *     pause K              as run, but after K steps prints "PAUSED <pid>" and waits for a line on stdin
+ *     state K M            K steps, get + serialise every state, M steps, set the state back and
+ *                          run M steps again, then deserialise the bytes, set, M steps: all three
+ *                          runs and the re-serialised bytes must be identical (exit 3 if not)
+ *     late-set NAME VR V   after initialisation, fmi2SetReal(VR, V) on NAME; prints the status
+ * Exit status: 0 success, 2 an FMI call failed (its name and status on stderr), 3 state mismatch,
+ * 1 usage or load errors.
+ */
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+
+#include "../../fmu_launcher/fmi2_types.h"
+
+#define MAX_FMUS 8
+#define MAX_ITEMS 256
+
+typedef fmi2Component (*InstantiateFn)(fmi2String, fmi2Type, fmi2String, fmi2String, const fmi2CallbackFunctions *,
+                                       fmi2Boolean, fmi2Boolean);
+typedef void (*FreeFn)(fmi2Component);
+typedef fmi2Status (*SetupFn)(fmi2Component, fmi2Boolean, fmi2Real, fmi2Real, fmi2Boolean, fmi2Real);
+typedef fmi2Status (*ModeFn)(fmi2Component);
+typedef fmi2Status (*GetRealFn)(fmi2Component, const fmi2ValueReference[], size_t, fmi2Real[]);
+typedef fmi2Status (*SetRealFn)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Real[]);
+typedef fmi2Status (*SetIntFn)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Integer[]);
+typedef fmi2Status (*DoStepFn)(fmi2Component, fmi2Real, fmi2Real, fmi2Boolean);
+typedef fmi2Status (*GetStateFn)(fmi2Component, fmi2FMUstate *);
+typedef fmi2Status (*SetStateFn)(fmi2Component, fmi2FMUstate);
+typedef fmi2Status (*SizeFn)(fmi2Component, fmi2FMUstate, size_t *);
+typedef fmi2Status (*SerializeFn)(fmi2Component, fmi2FMUstate, fmi2Byte[], size_t);
+typedef fmi2Status (*DeserializeFn)(fmi2Component, const fmi2Byte[], size_t, fmi2FMUstate *);
+
+typedef struct {
+    char name[64], dir[1024], id[128], guid[128];
+    void *library;
+    fmi2Component c;
+    InstantiateFn instantiate;
+    FreeFn free_instance;
+    SetupFn setup;
+    ModeFn enter_init, exit_init, terminate;
+    GetRealFn get_real;
+    SetRealFn set_real;
+    SetIntFn set_integer, set_boolean;
+    DoStepFn do_step;
+    GetStateFn get_state, free_state;
+    SetStateFn set_state;
+    SizeFn state_size;
+    SerializeFn serialize;
+    DeserializeFn deserialize;
+} Fmu;
+
+typedef struct { int fmu; char kind; fmi2ValueReference vr; double value; } Start;
+typedef struct { int from, to; fmi2ValueReference from_vr, to_vr; } Connection;
+typedef struct { int fmu; fmi2ValueReference vr; } Record;
+
+static Fmu fmus[MAX_FMUS];
+static int fmu_count;
+static Start starts[MAX_ITEMS];
+static int start_count;
+static Connection connections[MAX_ITEMS];
+static int connection_count;
+static Record records[MAX_ITEMS];
+static int record_count;
+static double step_size = 1e-3;
+static long step_count = 10;
+
+static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status, fmi2String category,
+                   fmi2String message, ...) {
+    (void)env;
+    char text[8192];
+    va_list args;
+    va_start(args, message);
+    vsnprintf(text, sizeof text, message, args);
+    va_end(args);
+    fprintf(stderr, "LOG [%s] status=%d category=%s: %s\n", name, (int)status, category, text);
+}
+
+static const fmi2CallbackFunctions callbacks = {logger, calloc, free, NULL, NULL};
+
+static int find_fmu(const char *name) {
+    for (int i = 0; i < fmu_count; ++i)
+        if (strcmp(fmus[i].name, name) == 0) return i;
+    fprintf(stderr, "host: unknown instance %s\n", name);
+    exit(1);
+}
+
+static void *symbol(Fmu *fmu, const char *name) {
+    void *address = dlsym(fmu->library, name);
+    if (address == NULL) {
+        fprintf(stderr, "host: %s lacks %s\n", fmu->id, name);
+        exit(1);
+    }
+    return address;
+}
+
+static void check(fmi2Status status, const char *function, const Fmu *fmu) {
+    if (status == fmi2OK || status == fmi2Warning) return;
+    fprintf(stderr, "FAILED %s %s status=%d\n", function, fmu->name, (int)status);
+    fflush(stdout);
+    for (int i = 0; i < fmu_count; ++i)
+        if (fmus[i].c != NULL) fmus[i].free_instance(fmus[i].c);
+    exit(2);
+}
+
+static void read_config(const char *path) {
+    FILE *stream = fopen(path, "r");
+    if (stream == NULL) {
+        perror(path);
+        exit(1);
+    }
+    char line[4096], a[1024], b[1024], kind[16];
+    while (fgets(line, sizeof line, stream)) {
+        unsigned vr, vr2;
+        double value;
+        if (sscanf(line, "fmu %63s %1023s %127s %127s", fmus[fmu_count].name, fmus[fmu_count].dir,
+                   fmus[fmu_count].id, fmus[fmu_count].guid) == 4) {
+            ++fmu_count;
+        } else if (sscanf(line, "%15s %1023s %u %lf", kind, a, &vr, &value) == 4 &&
+                   (!strcmp(kind, "real") || !strcmp(kind, "int") || !strcmp(kind, "bool"))) {
+            starts[start_count++] = (Start){find_fmu(a), kind[0], vr, value};
+        } else if (sscanf(line, "connect %1023s %u %1023s %u", a, &vr, b, &vr2) == 4) {
+            connections[connection_count++] = (Connection){find_fmu(a), find_fmu(b), vr, vr2};
+        } else if (sscanf(line, "record %1023s %u", a, &vr) == 2) {
+            records[record_count++] = (Record){find_fmu(a), vr};
+        } else if (sscanf(line, "step %lf %ld", &step_size, &step_count) == 2) {
+        }
+    }
+    fclose(stream);
+}
+
+static void load(Fmu *fmu) {
+    char path[2048];
+    snprintf(path, sizeof path, "%s/binaries/linux64/%s.so", fmu->dir, fmu->id);
+    fmu->library = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (fmu->library == NULL) {
+        fprintf(stderr, "host: dlopen %s: %s\n", path, dlerror());
+        exit(1);
+    }
+    fmu->instantiate = (InstantiateFn)symbol(fmu, "fmi2Instantiate");
+    fmu->free_instance = (FreeFn)symbol(fmu, "fmi2FreeInstance");
+    fmu->setup = (SetupFn)symbol(fmu, "fmi2SetupExperiment");
+    fmu->enter_init = (ModeFn)symbol(fmu, "fmi2EnterInitializationMode");
+    fmu->exit_init = (ModeFn)symbol(fmu, "fmi2ExitInitializationMode");
+    fmu->terminate = (ModeFn)symbol(fmu, "fmi2Terminate");
+    fmu->get_real = (GetRealFn)symbol(fmu, "fmi2GetReal");
+    fmu->set_real = (SetRealFn)symbol(fmu, "fmi2SetReal");
+    fmu->set_integer = (SetIntFn)symbol(fmu, "fmi2SetInteger");
+    fmu->set_boolean = (SetIntFn)symbol(fmu, "fmi2SetBoolean");
+    fmu->do_step = (DoStepFn)symbol(fmu, "fmi2DoStep");
+    fmu->get_state = (GetStateFn)symbol(fmu, "fmi2GetFMUstate");
+    fmu->set_state = (SetStateFn)symbol(fmu, "fmi2SetFMUstate");
+    fmu->free_state = (GetStateFn)symbol(fmu, "fmi2FreeFMUstate");
+    fmu->state_size = (SizeFn)symbol(fmu, "fmi2SerializedFMUstateSize");
+    fmu->serialize = (SerializeFn)symbol(fmu, "fmi2SerializeFMUstate");
+    fmu->deserialize = (DeserializeFn)symbol(fmu, "fmi2DeSerializeFMUstate");
+}
+
+static void initialize(double stop_time) {
+    for (int i = 0; i < fmu_count; ++i) {
+        Fmu *fmu = &fmus[i];
+        char uri[2048];
+        snprintf(uri, sizeof uri, "file://%s/resources", fmu->dir);
+        fmu->c = fmu->instantiate(fmu->name, fmi2CoSimulation, fmu->guid, uri, &callbacks, fmi2False, fmi2True);
+        if (fmu->c == NULL) {
+            fprintf(stderr, "FAILED fmi2Instantiate %s\n", fmu->name);
+            for (int j = 0; j < i; ++j) fmus[j].free_instance(fmus[j].c);
+            exit(2);
+        }
+        check(fmu->setup(fmu->c, fmi2False, 0.0, 0.0, fmi2True, stop_time), "fmi2SetupExperiment", fmu);
+        check(fmu->enter_init(fmu->c), "fmi2EnterInitializationMode", fmu);
+    }
+    for (int i = 0; i < start_count; ++i) {
+        Fmu *fmu = &fmus[starts[i].fmu];
+        if (starts[i].kind == 'r') {
+            check(fmu->set_real(fmu->c, &starts[i].vr, 1, &starts[i].value), "fmi2SetReal", fmu);
+        } else {
+            fmi2Integer value = (fmi2Integer)starts[i].value;
+            check((starts[i].kind == 'i' ? fmu->set_integer : fmu->set_boolean)(fmu->c, &starts[i].vr, 1, &value),
+                  starts[i].kind == 'i' ? "fmi2SetInteger" : "fmi2SetBoolean", fmu);
+        }
+    }
+    /* initialization mode: move values along the connections until they settle (as our master does) */
+    double previous[MAX_ITEMS];
+    for (int sweep = 0; sweep < 20; ++sweep) {
+        int changed = 0;
+        for (int i = 0; i < connection_count; ++i) {
+            Fmu *from = &fmus[connections[i].from], *to = &fmus[connections[i].to];
+            double value;
+            check(from->get_real(from->c, &connections[i].from_vr, 1, &value), "fmi2GetReal", from);
+            check(to->set_real(to->c, &connections[i].to_vr, 1, &value), "fmi2SetReal", to);
+            changed |= sweep == 0 || memcmp(&value, &previous[i], sizeof value) != 0;
+            previous[i] = value;
+        }
+        if (!changed) break;
+    }
+    for (int i = 0; i < fmu_count; ++i) check(fmus[i].exit_init(fmus[i].c), "fmi2ExitInitializationMode", &fmus[i]);
+}
+
+/* one Jacobi step from t: all outputs at t, then all inputs, then every doStep; values of the records after it */
+static void step(double t, double *recorded) {
+    double values[MAX_ITEMS];
+    for (int i = 0; i < connection_count; ++i) {
+        Fmu *from = &fmus[connections[i].from];
+        check(from->get_real(from->c, &connections[i].from_vr, 1, &values[i]), "fmi2GetReal", from);
+    }
+    for (int i = 0; i < connection_count; ++i) {
+        Fmu *to = &fmus[connections[i].to];
+        check(to->set_real(to->c, &connections[i].to_vr, 1, &values[i]), "fmi2SetReal", to);
+    }
+    for (int i = 0; i < fmu_count; ++i) check(fmus[i].do_step(fmus[i].c, t, step_size, fmi2True), "fmi2DoStep", &fmus[i]);
+    for (int i = 0; i < record_count; ++i) {
+        Fmu *fmu = &fmus[records[i].fmu];
+        check(fmu->get_real(fmu->c, &records[i].vr, 1, &recorded[i]), "fmi2GetReal", fmu);
+    }
+}
+
+static void print_row(double t, const double *recorded) {
+    printf("%.17g", t);
+    for (int i = 0; i < record_count; ++i) printf(" %.17g", recorded[i]);
+    printf("\n");
+}
+
+static void finish(void) {
+    for (int i = 0; i < fmu_count; ++i) {
+        check(fmus[i].terminate(fmus[i].c), "fmi2Terminate", &fmus[i]);
+        fmus[i].free_instance(fmus[i].c);
+        fmus[i].c = NULL;
+    }
+}
+
+/* M steps from step k, into rows (M x record_count) */
+static void run_steps(long k, long m, double *rows) {
+    for (long n = 0; n < m; ++n) step((double)(k + n) * step_size, rows + n * record_count);
+}
+
+int main(int argc, char **argv) {
+    if (argc < 3) {
+        fprintf(stderr, "usage: host CONFIG run|pause K|state K M|late-set NAME VR VALUE\n");
+        return 1;
+    }
+    read_config(argv[1]);
+    const char *mode = argv[2];
+    for (int i = 0; i < fmu_count; ++i) load(&fmus[i]);
+    double recorded[MAX_ITEMS];
+
+    if (strcmp(mode, "run") == 0 || strcmp(mode, "pause") == 0) {
+        long pause_at = strcmp(mode, "pause") == 0 && argc > 3 ? atol(argv[3]) : -1;
+        initialize((double)step_count * step_size);
+        for (long n = 0; n < step_count; ++n) {
+            if (n == pause_at) {
+                printf("PAUSED %d\n", (int)getpid());
+                fflush(stdout);
+                char line[16];
+                if (fgets(line, sizeof line, stdin) == NULL) return 1;
+            }
+            step((double)n * step_size, recorded);
+            print_row((double)(n + 1) * step_size, recorded);
+        }
+        finish();
+        return 0;
+    }
+    if (strcmp(mode, "state") == 0 && argc > 4) {
+        long k = atol(argv[3]), m = atol(argv[4]);
+        initialize((double)(k + m) * step_size);
+        double *warm_up = malloc(sizeof(double) * (size_t)(k ? k : 1) * (size_t)(record_count ? record_count : 1));
+        run_steps(0, k, warm_up);
+        free(warm_up);
+        fmi2FMUstate saved[MAX_FMUS] = {0}, restored[MAX_FMUS] = {0};
+        fmi2Byte *bytes[MAX_FMUS];
+        size_t sizes[MAX_FMUS];
+        for (int i = 0; i < fmu_count; ++i) {
+            Fmu *fmu = &fmus[i];
+            check(fmu->get_state(fmu->c, &saved[i]), "fmi2GetFMUstate", fmu);
+            check(fmu->state_size(fmu->c, saved[i], &sizes[i]), "fmi2SerializedFMUstateSize", fmu);
+            bytes[i] = malloc(sizes[i]);
+            check(fmu->serialize(fmu->c, saved[i], bytes[i], sizes[i]), "fmi2SerializeFMUstate", fmu);
+            printf("STATE %s %zu bytes\n", fmu->name, sizes[i]);
+        }
+        size_t row_bytes = sizeof(double) * (size_t)m * (size_t)record_count;
+        double *first = malloc(row_bytes), *second = malloc(row_bytes), *third = malloc(row_bytes);
+        run_steps(k, m, first);
+        for (int i = 0; i < fmu_count; ++i) check(fmus[i].set_state(fmus[i].c, saved[i]), "fmi2SetFMUstate", &fmus[i]);
+        run_steps(k, m, second);
+        int same = memcmp(first, second, row_bytes) == 0;
+        printf("REPLAY get/set %s\n", same ? "identical" : "DIFFERENT");
+        for (int i = 0; i < fmu_count; ++i) {
+            Fmu *fmu = &fmus[i];
+            check(fmu->deserialize(fmu->c, bytes[i], sizes[i], &restored[i]), "fmi2DeSerializeFMUstate", fmu);
+            check(fmu->set_state(fmu->c, restored[i]), "fmi2SetFMUstate", fmu);
+        }
+        run_steps(k, m, third);
+        int same_serialized = memcmp(first, third, row_bytes) == 0;
+        printf("REPLAY serialized %s\n", same_serialized ? "identical" : "DIFFERENT");
+        int same_bytes = 1;
+        for (int i = 0; i < fmu_count; ++i) {
+            Fmu *fmu = &fmus[i];
+            size_t size = 0;
+            check(fmu->state_size(fmu->c, restored[i], &size), "fmi2SerializedFMUstateSize", fmu);
+            fmi2Byte *again = malloc(size ? size : 1);
+            check(fmu->serialize(fmu->c, restored[i], again, size), "fmi2SerializeFMUstate", fmu);
+            same_bytes &= size == sizes[i] && memcmp(again, bytes[i], size) == 0;
+            free(again);
+            check(fmu->free_state(fmu->c, &saved[i]), "fmi2FreeFMUstate", fmu);
+            check(fmu->free_state(fmu->c, &restored[i]), "fmi2FreeFMUstate", fmu);
+            if (saved[i] != NULL || restored[i] != NULL) same_bytes = 0;
+            free(bytes[i]);
+        }
+        printf("BYTES %s\n", same_bytes ? "identical" : "DIFFERENT");
+        for (long n = 0; n < m; ++n) print_row((double)(k + n + 1) * step_size, first + n * record_count);
+        free(first);
+        free(second);
+        free(third);
+        finish();
+        return same && same_serialized && same_bytes ? 0 : 3;
+    }
+    if (strcmp(mode, "late-set") == 0 && argc > 5) {
+        Fmu *fmu = &fmus[find_fmu(argv[3])];
+        fmi2ValueReference vr = (fmi2ValueReference)atol(argv[4]);
+        double value = atof(argv[5]);
+        initialize(1.0);
+        fmi2Status status = fmu->set_real(fmu->c, &vr, 1, &value);
+        printf("STATUS %d\n", (int)status);
+        for (int i = 0; i < fmu_count; ++i) fmus[i].free_instance(fmus[i].c);
+        return 0;
+    }
+    fprintf(stderr, "host: unknown mode %s\n", mode);
+    return 1;
+}
