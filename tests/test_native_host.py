@@ -20,18 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from native_host_support import (CONNECTIONS, CONTROLLER_PARAMETERS, PLANT_PARAMETERS, H, Config,
+                                 compile_host, extract_fmus, paper_loop)
 
 pytestmark = pytest.mark.fmu
-
-HOST_SOURCE = Path(__file__).resolve().parent / "native_host" / "host.c"
-H = 0.0005
-PLANT_PARAMETERS = {"m0": 1.0, "m1": 0.5, "l": 0.5, "g": 9.81, "q1_0": 0.2, "dq1_0": 0.0, "q2_0": 0.2,
-                    "dq2_0": 0.0, "disturbance": True}
-CONTROLLER_PARAMETERS = {"rho": 0.12, "q_weight": 10.0, "alpha": 1.0, "gamma": 0.01, "alpha1": 2.0,
-                         "alpha2": 1.0, "mf_count": 5, "mf_span": 0.4, "mf_width": 1.0}
-CONNECTIONS = [("plant", n, "controller", n) for n in ("q1", "dq1", "q2", "dq2")] + \
-              [("controller", n, "plant", n) for n in ("u1", "u2")]
-
 
 def _tool(name: str) -> str:
     path = shutil.which(name)
@@ -45,68 +37,13 @@ def _tool(name: str) -> str:
 @pytest.fixture(scope="module")
 def host(tmp_path_factory) -> Path:
     """The compiled native host."""
-    compiler = _tool("cc")
-    out = tmp_path_factory.mktemp("native_host") / "host"
-    subprocess.run([compiler, "-std=c11", "-O2", "-g", "-Wall", "-Wextra", "-Werror", "-o", str(out),
-                    str(HOST_SOURCE), "-ldl"], check=True)
-    return out
+    return compile_host(_tool("cc"), tmp_path_factory.mktemp("native_host") / "host")
 
 
 @pytest.fixture(scope="module")
 def fmus(built_fmus, tmp_path_factory) -> dict:
     """name -> (unzip dir, model description) of both FMUs, extracted once."""
-    from fmpy import extract, read_model_description
-
-    root = tmp_path_factory.mktemp("native_fmus")
-    result = {}
-    for model, path in built_fmus.items():
-        directory = root / model
-        extract(str(path), str(directory))
-        result[model] = (directory, read_model_description(str(path)))
-    return result
-
-
-class Config:
-    """Writes the host's configuration file (see host.c)."""
-
-    def __init__(self, fmus: dict):
-        self.fmus = fmus
-        self.lines: list[str] = []
-        self.models: dict[str, str] = {}
-        self.recorded: list[str] = []
-
-    def _variable(self, instance: str, name: str):
-        description = self.fmus[self.models[instance]][1]
-        return next(v for v in description.modelVariables if v.name == name)
-
-    def vr(self, instance: str, name: str) -> int:
-        return self._variable(instance, name).valueReference
-
-    def add(self, instance: str, model: str, parameters: dict) -> "Config":
-        directory, description = self.fmus[model]
-        self.models[instance] = model
-        self.lines.append(f"fmu {instance} {directory} {description.coSimulation.modelIdentifier} "
-                          f"{description.guid}")
-        for name, value in parameters.items():
-            variable = self._variable(instance, name)
-            kind = {"Real": "real", "Integer": "int", "Boolean": "bool"}[variable.type]
-            self.lines.append(f"{kind} {instance} {variable.valueReference} {float(value)!r}")
-        return self
-
-    def connect(self, source: str, output: str, target: str, input_: str) -> "Config":
-        self.lines.append(f"connect {source} {self.vr(source, output)} {target} {self.vr(target, input_)}")
-        return self
-
-    def record_outputs(self, instance: str) -> "Config":
-        for variable in self.fmus[self.models[instance]][1].modelVariables:
-            if variable.causality == "output":
-                self.lines.append(f"record {instance} {variable.valueReference}")
-                self.recorded.append(f"{instance}.{variable.name}")
-        return self
-
-    def write(self, path: Path, *, steps: int) -> Path:
-        path.write_text("\n".join(self.lines + [f"step {H!r} {steps}"]) + "\n", encoding="utf-8")
-        return path
+    return extract_fmus(built_fmus, tmp_path_factory.mktemp("native_fmus"))
 
 
 def _closed_loop(fmus: dict) -> Config:
@@ -158,12 +95,12 @@ def _children(pid: int) -> list[int]:
     return children
 
 
-def _master_jacobi(built_fmus: dict, stop_time: float):
+def _master_jacobi(built_fmus: dict, stop_time: float, *, rho: float = 0.12, algorithm: str = "jacobi"):
     import cosim
     from master_fixtures import paper_system
 
-    system = paper_system(built_fmus).with_parameters({"controller.rho": 0.12}) \
-        .replace(stop_time=stop_time, algorithm="jacobi", output_interval=H)
+    system = paper_system(built_fmus).with_parameters({"controller.rho": rho}) \
+        .replace(stop_time=stop_time, algorithm=algorithm, output_interval=H)
     result = cosim.simulate(system)
     assert result.completed, result.error
     return result
@@ -243,6 +180,19 @@ def test_closed_loop_matches_the_master_jacobi_run(host, fmus, built_fmus, tmp_p
         assert state in config.recorded and state in columns
     assert compared >= 6
     assert np.ptp(rows[:, 1]) > 1e-2  # the loop moved
+
+
+def test_gauss_seidel_paper_loop_matches_the_master(host, fmus, built_fmus, tmp_path):
+    """The paper's own set-up (rho = 0.04, controller then plant), 0.5 s."""
+    steps = 1000
+    config = paper_loop(fmus, rho=0.04, gauss_seidel=True)
+    completed = _run(host, config.write(tmp_path / "gs.cfg", steps=steps))
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    rows = _rows(completed.stdout)
+    master = _master_jacobi(built_fmus, steps * H, rho=0.04, algorithm="gauss-seidel")
+    for column, name in enumerate(config.recorded, start=1):
+        if name in master.data.dtype.names:
+            np.testing.assert_allclose(rows[:, column], master.data[name][1:], rtol=0, atol=1e-12, err_msg=name)
 
 
 def test_each_fmu_alone_matches_the_in_process_path(host, fmus, tmp_path):

@@ -8,6 +8,8 @@
  *     connect FROM_NAME VR TO_NAME VR
  *     record NAME VR              printed after every step
  *     step H N                    communication step size and number of steps
+ *     gauss-seidel                instances step in the order of their fmu lines, each after setting
+ *                                 its inputs from the current outputs (default: Jacobi)
  *
  * MODES
  * Initialization: setupExperiment, enterInitializationMode, the start values, then values moved
@@ -15,6 +17,8 @@
  *
  *     run                  Jacobi: every step reads all connected outputs, sets all inputs, steps
  *                          every instance; prints "t v..." (%.17g) after each step
+ *     time K               as run, but reads the records only every K steps (prints those rows),
+ *                          and prints "LOOP_SECONDS s": the wall time of the stepping loop
  *     pause K              as run, but after K steps prints "PAUSED <pid>" and waits for a line on stdin
  *     state K M            K steps, get + serialise every state, M steps, set the state back and
  *                          run M steps again, then deserialise the bytes, set, M steps: all three
@@ -29,6 +33,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 #include <unistd.h>
 
 #include "../../fmu_launcher/fmi2_types.h"
@@ -84,6 +89,7 @@ static Record records[MAX_ITEMS];
 static int record_count;
 static double step_size = 1e-3;
 static long step_count = 10;
+static int gauss_seidel;
 
 static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status, fmi2String category,
                    fmi2String message, ...) {
@@ -144,6 +150,8 @@ static void read_config(const char *path) {
         } else if (sscanf(line, "record %1023s %u", a, &vr) == 2) {
             records[record_count++] = (Record){find_fmu(a), vr};
         } else if (sscanf(line, "step %lf %ld", &step_size, &step_count) == 2) {
+        } else if (strncmp(line, "gauss-seidel", 12) == 0) {
+            gauss_seidel = 1;
         }
     }
     fclose(stream);
@@ -217,8 +225,33 @@ static void initialize(double stop_time) {
     for (int i = 0; i < fmu_count; ++i) check(fmus[i].exit_init(fmus[i].c), "fmi2ExitInitializationMode", &fmus[i]);
 }
 
-/* one Jacobi step from t: all outputs at t, then all inputs, then every doStep; values of the records after it */
-static void step(double t, double *recorded) {
+static void read_records(double *recorded) {
+    for (int i = 0; i < record_count; ++i) {
+        Fmu *fmu = &fmus[records[i].fmu];
+        check(fmu->get_real(fmu->c, &records[i].vr, 1, &recorded[i]), "fmi2GetReal", fmu);
+    }
+}
+
+/* one Gauss-Seidel step from t: each instance in turn takes the current outputs, then steps */
+static void step_gauss_seidel(double t) {
+    for (int k = 0; k < fmu_count; ++k) {
+        for (int i = 0; i < connection_count; ++i) {
+            if (connections[i].to != k) continue;
+            Fmu *from = &fmus[connections[i].from], *to = &fmus[k];
+            double value;
+            check(from->get_real(from->c, &connections[i].from_vr, 1, &value), "fmi2GetReal", from);
+            check(to->set_real(to->c, &connections[i].to_vr, 1, &value), "fmi2SetReal", to);
+        }
+        check(fmus[k].do_step(fmus[k].c, t, step_size, fmi2True), "fmi2DoStep", &fmus[k]);
+    }
+}
+
+/* one Jacobi step from t: all outputs at t, then all inputs, then every doStep */
+static void step_only(double t) {
+    if (gauss_seidel) {
+        step_gauss_seidel(t);
+        return;
+    }
     double values[MAX_ITEMS];
     for (int i = 0; i < connection_count; ++i) {
         Fmu *from = &fmus[connections[i].from];
@@ -229,10 +262,12 @@ static void step(double t, double *recorded) {
         check(to->set_real(to->c, &connections[i].to_vr, 1, &values[i]), "fmi2SetReal", to);
     }
     for (int i = 0; i < fmu_count; ++i) check(fmus[i].do_step(fmus[i].c, t, step_size, fmi2True), "fmi2DoStep", &fmus[i]);
-    for (int i = 0; i < record_count; ++i) {
-        Fmu *fmu = &fmus[records[i].fmu];
-        check(fmu->get_real(fmu->c, &records[i].vr, 1, &recorded[i]), "fmi2GetReal", fmu);
-    }
+}
+
+/* one step from t, then the records */
+static void step(double t, double *recorded) {
+    step_only(t);
+    read_records(recorded);
 }
 
 static void print_row(double t, const double *recorded) {
@@ -256,7 +291,7 @@ static void run_steps(long k, long m, double *rows) {
 
 int main(int argc, char **argv) {
     if (argc < 3) {
-        fprintf(stderr, "usage: host CONFIG run|pause K|state K M|late-set NAME VR VALUE\n");
+        fprintf(stderr, "usage: host CONFIG run|pause K|time K|state K M|late-set NAME VR VALUE\n");
         return 1;
     }
     read_config(argv[1]);
@@ -277,6 +312,24 @@ int main(int argc, char **argv) {
             step((double)n * step_size, recorded);
             print_row((double)(n + 1) * step_size, recorded);
         }
+        finish();
+        return 0;
+    }
+    if (strcmp(mode, "time") == 0 && argc > 3) {
+        long every = atol(argv[3]);
+        if (every < 1) every = 1;
+        initialize((double)step_count * step_size);
+        struct timespec start, end;
+        clock_gettime(CLOCK_MONOTONIC, &start);
+        for (long n = 0; n < step_count; ++n) {
+            step_only((double)n * step_size);
+            if ((n + 1) % every == 0) {
+                read_records(recorded);
+                print_row((double)(n + 1) * step_size, recorded);
+            }
+        }
+        clock_gettime(CLOCK_MONOTONIC, &end);
+        printf("LOOP_SECONDS %.9f\n", (double)(end.tv_sec - start.tv_sec) + 1e-9 * (double)(end.tv_nsec - start.tv_nsec));
         finish();
         return 0;
     }
