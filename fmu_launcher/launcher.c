@@ -3,9 +3,10 @@
  * Two paths, chosen per instance in fmi2Instantiate:
  *
  * - In a Python host (the process exports Py_IsInitialized and it returns true) that can
- *   import numpy, scipy and pythonfmu, every call goes to pythonfmu's own wrapper library,
- *   shipped next to this file as <modelIdentifier>_pythonfmu.so: the FMU runs in the host's
- *   interpreter, exactly as a plain pythonfmu FMU does.
+ *   import numpy and scipy (pythonfmu itself is bundled in the FMU's resources), every call
+ *   goes to pythonfmu's own wrapper library, shipped next to this file as
+ *   <modelIdentifier>_pythonfmu.so: the FMU runs in the host's interpreter, exactly as a plain
+ *   pythonfmu FMU does.
  * - Otherwise libpython is never loaded into the host. Each instance starts a worker process
  *   (a Python interpreter running resources/rnfc_fmu_worker.py, which runs this FMU's bundled
  *   slave class) and talks to it over a Unix socket pair with the protocol of protocol.h.
@@ -16,6 +17,13 @@
  * The interpreter is the first line of resources/worker-python.txt (written by the build), or
  * the environment variable RNFC_FMU_PYTHON. RNFC_FMU_TIMEOUT (seconds, default 60) bounds the
  * wait for any reply; RNFC_FMU_OUT_OF_PROCESS=1 selects the worker even in a Python host.
+ *
+ * The worker ends at the end of file on its socket: when the instance is freed, or when the host
+ * exits or dies (the kernel closes the host's end). PR_SET_PDEATHSIG is not used: it fires when
+ * the *thread* that forked exits, and hosts that instantiate from a thread pool would lose their
+ * workers. The sockets are close-on-exec and each worker closes every other descriptor, so no
+ * other process keeps a worker's socket open. A worker that ends or stops answering makes the
+ * call return fmi2Error with a logged message, never a signal in the host (MSG_NOSIGNAL).
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -253,7 +261,7 @@ static int python_host(char *missing, size_t missing_size) {
         snprintf(missing, missing_size, "the Python C API");
         return 1;
     }
-    static const char *const modules[] = {"numpy", "scipy", "scipy.integrate", "pythonfmu"};
+    static const char *const modules[] = {"numpy", "scipy", "scipy.integrate"};
     int result = 2;
     int gil = ensure();
     for (size_t i = 0; i < sizeof modules / sizeof modules[0]; ++i) {
@@ -520,7 +528,7 @@ static char *python_path(Instance *instance, const char *resources) {
     FILE *stream = fopen(file, "r");
     if (stream == NULL) {
         logf_(instance, fmi2Error, "fmi2Instantiate: cannot read %s (%s), which names the Python interpreter that "
-              "runs the model; set RNFC_FMU_PYTHON to one with numpy, scipy and pythonfmu",
+              "runs the model; set RNFC_FMU_PYTHON to one with numpy and scipy",
               file, strerror(errno));
         return NULL;
     }
@@ -757,7 +765,7 @@ static int start_worker(Instance *instance, const char *guid, const char *uri, i
         goto done;
     }
     if (status > fmi2Warning) {
-        /* the worker logged why (interpreter version, missing numpy/scipy/pythonfmu, the model's own error) */
+        /* the worker logged why (interpreter version, missing numpy/scipy, the model's own error) */
         logf_(instance, fmi2Error, "fmi2Instantiate: the model's worker (%s) could not instantiate %s", python,
               instance->name);
         stop_worker(instance);

@@ -179,12 +179,13 @@ class Worker:
                              f"the worker interpreter is {interpreter}; choose another with "
                              "RNFC_FMU_PYTHON or 'rnfc-cosim build --python PATH'")
             return self._reply(ERROR)
+        # pythonfmu comes from the FMU's resources (this script's folder, first on sys.path)
         for module in ("numpy", "scipy", "scipy.integrate", "pythonfmu"):
             try:
                 __import__(module)
             except ImportError as exc:
                 self._log(ERROR, f"the worker interpreter {interpreter} cannot import {module} ({exc}); "
-                                 "install numpy, scipy and pythonfmu there, or choose another interpreter "
+                                 "install numpy and scipy there, or choose another interpreter "
                                  "with RNFC_FMU_PYTHON or 'rnfc-cosim build --python PATH'")
                 return self._reply(ERROR)
         try:

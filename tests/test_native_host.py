@@ -448,3 +448,52 @@ def test_fmpy_through_the_worker_gives_the_in_process_results(built_fmus, monkey
     worker = _master_jacobi(built_fmus, 0.05)
     for name in ("plant.q1", "plant.dq1", "plant.q2", "plant.dq2", "controller.u1", "controller.u2"):
         np.testing.assert_array_equal(worker.data[name], in_process.data[name], err_msg=name)
+
+
+def test_state_serialised_by_one_path_restores_in_the_other(fmus, monkeypatch):
+    """One process, two instances of the plant: one in process, one in a worker. After the same
+    steps they serialise to the same bytes, and either path continues from the other's bytes."""
+    from fmpy.fmi2 import FMU2Slave
+
+    directory, description = fmus["PendulumPlant"]
+    variables = {v.name: v for v in description.modelVariables}
+    outputs = [v.valueReference for v in description.modelVariables if v.causality == "output"]
+
+    def start(name: str, out_of_process: bool) -> FMU2Slave:
+        if out_of_process:
+            monkeypatch.setenv("RNFC_FMU_OUT_OF_PROCESS", "1")
+        else:
+            monkeypatch.delenv("RNFC_FMU_OUT_OF_PROCESS", raising=False)
+        slave = FMU2Slave(guid=description.guid, unzipDirectory=str(directory),
+                          modelIdentifier="PendulumPlant", instanceName=name)
+        slave.instantiate(loggingOn=True)
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.setReal([variables["q1_0"].valueReference], [0.15])
+        slave.exitInitializationMode()
+        return slave
+
+    def run(slave: FMU2Slave, first: int, count: int) -> np.ndarray:
+        rows = []
+        for n in range(first, first + count):
+            slave.setReal([variables["u1"].valueReference, variables["u2"].valueReference], [0.3, -0.2])
+            slave.doStep(n * H, H)
+            rows.append(slave.getReal(outputs))
+        return np.array(rows)
+
+    local, remote = start("local", False), start("remote", True)
+    try:
+        np.testing.assert_array_equal(run(local, 0, 30), run(remote, 0, 30))
+        local_bytes = local.serializeFMUstate(local.getFMUstate())
+        remote_bytes = remote.serializeFMUstate(remote.getFMUstate())
+        assert bytes(local_bytes) == bytes(remote_bytes) and len(local_bytes) > 100
+        ahead = run(local, 30, 20)
+        remote.setFMUstate(remote.deSerializeFMUstate(local_bytes))
+        np.testing.assert_array_equal(run(remote, 30, 20), ahead)
+        run(remote, 50, 5)  # move the worker on, then back from its own bytes into the local one
+        local.setFMUstate(local.deSerializeFMUstate(remote_bytes))
+        np.testing.assert_array_equal(run(local, 30, 20), ahead)
+    finally:
+        for slave in (local, remote):
+            slave.terminate()
+            slave.freeInstance()

@@ -25,7 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="rebuild even when the source hash of an FMU is unchanged")
     parser.add_argument("--python", metavar="PATH", default=None,
-                        help="Python interpreter (with numpy, scipy and pythonfmu) that runs the model in "
+                        help="Python interpreter (with numpy and scipy) that runs the model in "
                              "hosts that are not Python (default: the one running this command; "
                              "RNFC_FMU_PYTHON overrides it at run time)")
 

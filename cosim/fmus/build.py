@@ -58,8 +58,9 @@ _LAUNCHER_SOURCES = ("launcher.c", "protocol.h", "fmi2_types.h", "worker.py")
 #: names inside the FMU (fmu_launcher/launcher.c looks for them)
 WORKER_SCRIPT = "rnfc_fmu_worker.py"
 WORKER_PYTHON_FILE = "worker-python.txt"
-#: what the worker imports besides the standard library (fmu_launcher/worker.py checks the same)
-_WORKER_MODULES = ("numpy", "scipy", "scipy.integrate", "pythonfmu")
+#: what the worker imports besides the standard library and the FMU's own bundled pythonfmu
+#: (fmu_launcher/worker.py checks the same)
+_WORKER_MODULES = ("numpy", "scipy", "scipy.integrate")
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,7 @@ def check_worker_python(python: str | os.PathLike) -> str:
     if completed.returncode != 0:
         lines = completed.stderr.strip().splitlines() or [f"exit status {completed.returncode}"]
         raise RuntimeError(f"--python {python} cannot run the FMUs' worker "
-                           f"(it needs numpy, scipy and pythonfmu): {lines[-1]}")
+                           f"(it needs numpy and scipy): {lines[-1]}")
     return path
 
 
