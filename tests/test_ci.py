@@ -24,8 +24,9 @@ def test_only_ci_true_or_1_counts_as_ci(monkeypatch, value, expected):
 
 def test_ci_installs_the_system_packages_the_tests_need():
     text = CI_SCRIPT.read_text(encoding="utf-8")
-    # libtbb12 for ecospy, valgrind for test_fmu_exit.py, gcc as the C compiler
-    for package in ("libtbb12", "valgrind", "gcc"):
+    # libtbb12 for ecospy, valgrind for test_fmu_exit.py and test_native_host.py, gcc and its
+    # headers for the FMUs' launcher and the native host, binutils for nm/readelf
+    for package in ("libtbb12", "valgrind", "gcc", "libc6-dev", "binutils"):
         assert re.search(rf"missing\+=\({re.escape(package)}\)", text), package
     update, install = text.find("apt-get update"), text.find("apt-get install")
     assert 0 <= update < install
