@@ -148,6 +148,8 @@ typedef struct Instance {
     uint32_t *prefetch_list, prefetch_count; /* outputs doStep asks for */
     double last_successful_time;
     Buffer out, in;
+    unsigned char ahead[4096]; /* bytes received, not yet consumed: ahead[ahead_start, ahead_end) */
+    size_t ahead_start, ahead_end;
 } Instance;
 
 typedef struct {
@@ -406,21 +408,37 @@ static int send_all(int fd, const unsigned char *data, size_t length) {
     return 1;
 }
 
-/* 1: read; 0: end of file or error; -1: timed out */
-static int receive_all(int fd, unsigned char *data, size_t length, double deadline) {
+/* 1: read; 0: end of file or error; -1: timed out. Reads ahead, so that a reply's header and
+   payload usually take one poll and one recv together. */
+static int receive_all(Instance *instance, unsigned char *data, size_t length, double deadline) {
     while (length > 0) {
+        if (instance->ahead_start < instance->ahead_end) {
+            size_t n = instance->ahead_end - instance->ahead_start;
+            if (n > length) n = length;
+            memcpy(data, instance->ahead + instance->ahead_start, n);
+            instance->ahead_start += n;
+            data += n;
+            length -= n;
+            continue;
+        }
         double left = deadline - monotonic_seconds();
         if (left <= 0) return -1;
-        struct pollfd poller = {fd, POLLIN, 0};
+        struct pollfd poller = {instance->socket, POLLIN, 0};
         int ready = poll(&poller, 1, left > 2e6 ? 2000000000 : (int)(left * 1000.0) + 1);
         if (ready < 0 && errno == EINTR) continue;
         if (ready < 0) return 0;
         if (ready == 0) continue; /* the loop re-checks the deadline */
-        ssize_t got = recv(fd, data, length, 0);
+        int direct = length >= sizeof instance->ahead;
+        ssize_t got = recv(instance->socket, direct ? data : instance->ahead, direct ? length : sizeof instance->ahead, 0);
         if (got < 0 && (errno == EINTR || errno == EAGAIN)) continue;
         if (got <= 0) return 0;
-        data += got;
-        length -= (size_t)got;
+        if (direct) {
+            data += got;
+            length -= (size_t)got;
+        } else {
+            instance->ahead_start = 0;
+            instance->ahead_end = (size_t)got;
+        }
     }
     return 1;
 }
@@ -445,11 +463,11 @@ static void begin_request(Instance *instance, uint32_t op) {
 static int receive_reply(Instance *instance, double deadline, fmi2Status *status_out) {
     for (;;) {
         uint32_t header[2];
-        int got = receive_all(instance->socket, (unsigned char *)header, sizeof header, deadline);
+        int got = receive_all(instance, (unsigned char *)header, sizeof header, deadline);
         if (got == 1) {
             instance->in.length = 0;
             if (header[1] > (1u << 30) || !reserve(&instance->in, (size_t)header[1] + 1)) return -2;
-            got = receive_all(instance->socket, instance->in.data, header[1], deadline);
+            got = receive_all(instance, instance->in.data, header[1], deadline);
         }
         if (got != 1) return got;
         unsigned char *data = instance->in.data;

@@ -31,6 +31,7 @@ OK, WARNING, DISCARD, ERROR, FATAL = range(5)
 
 SOCKET_FD, HOST_STDERR_FD = 3, 4
 _HEADER = struct.Struct("=II")
+_REQUEST = struct.Struct("=III")
 _STATUS = struct.Struct("=i")
 
 
@@ -52,29 +53,43 @@ class Channel:
 
     def __init__(self, fd):
         self.fd = fd
-        self.buffer = bytearray()
+        self.buffer = bytearray(1 << 16)
+        self.view = memoryview(self.buffer)
+        self.start = self.end = 0  # unread bytes: buffer[start:end]
 
-    def read_exactly(self, count):
-        buffer = self.buffer
-        while len(buffer) < count:
-            chunk = os.read(self.fd, max(65536, count - len(buffer)))
-            if not chunk:
+    def _fill(self, count):
+        """Make `count` bytes readable from self.start on."""
+        if self.start + count > len(self.buffer):
+            kept = self.end - self.start
+            if count > len(self.buffer):
+                bigger = bytearray(max(count, 2 * len(self.buffer)))
+                bigger[:kept] = self.view[self.start:self.end]
+                self.buffer, self.view = bigger, memoryview(bigger)
+            else:
+                self.view[:kept] = self.view[self.start:self.end]
+            self.start, self.end = 0, kept
+        while self.end - self.start < count:
+            got = os.readv(self.fd, [self.view[self.end:]])
+            if got == 0:
                 raise _EndOfInput
-            buffer += chunk
-        data = bytes(buffer[:count])
-        del buffer[:count]
-        return data
+            self.end += got
 
     def read_request(self):
         """(op, pending vrs, pending values, body)."""
-        op, body_length = _HEADER.unpack(self.read_exactly(8))
-        (pending,) = struct.unpack("=I", self.read_exactly(4))
+        self._fill(12)
+        op, body_length, pending = _REQUEST.unpack_from(self.buffer, self.start)
+        total = 12 + 12 * pending + body_length
+        self._fill(total)
+        offset = self.start + 12
         vrs = values = ()
         if pending:
-            data = self.read_exactly(12 * pending)
-            vrs = struct.unpack_from(f"={pending}I", data)
-            values = struct.unpack_from(f"={pending}d", data, 4 * pending)
-        return op, vrs, values, self.read_exactly(body_length)
+            vrs = struct.unpack_from(f"={pending}I", self.buffer, offset)
+            values = struct.unpack_from(f"={pending}d", self.buffer, offset + 4 * pending)
+        body = bytes(self.view[offset + 12 * pending:self.start + total])
+        self.start += total
+        if self.start == self.end:
+            self.start = self.end = 0
+        return op, vrs, values, body
 
     def write(self, data):
         view = memoryview(data)
