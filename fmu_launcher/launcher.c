@@ -594,6 +594,7 @@ static pid_t spawn_worker(const char *python, const char *script, int socket_end
     int b = fcntl(2, F_DUPFD, 10);
     int e = fcntl(startup_error, F_DUPFD, 10);
     int null = open("/dev/null", O_RDWR);
+    if (null >= 0 && null < 10) null = fcntl(null, F_DUPFD, 10); /* not onto 0-4 before the dup2s below */
     if (b < 0) b = null;
     dup2(null, 0);
     dup2(e, 1);
