@@ -51,7 +51,7 @@ def _pythonfmu_binary_copy(fmu: Path, out: Path) -> Path:
 def time_master(fmus: dict) -> float:
     """Seconds of the master's stepping loop (Execution.run) for the paper loop."""
     import cosim
-    from cosim.execution import Execution
+    from cosim.master.execution import Execution
 
     config = HERE.parent / "experiments" / "paper.toml"
     system = cosim.load_system(config, fmu_paths={"plant": fmus["PendulumPlant"],
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-native-") as tmp_name:
         tmp = Path(tmp_name)
         if args.fmus is None:
-            from cosim.fmu_build import build_fmus
+            from cosim.fmus.build import build_fmus
             built = build_fmus(tmp / "fmus", force=True)
         else:
             built = {model: args.fmus / f"{model}.fmu" for model in ("PendulumPlant", "RNFCController")}

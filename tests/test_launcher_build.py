@@ -17,7 +17,7 @@ LAUNCHER_FILES = ("fmu_launcher/launcher.c", "fmu_launcher/protocol.h", "fmu_lau
 
 
 def test_the_source_hash_covers_the_launcher_and_the_worker(built_fmus, tmp_path, monkeypatch):
-    import cosim.fmu_build as fmu_build
+    import cosim.fmus.build as fmu_build
 
     spec = fmu_build.FMU_SPECS[0]
     digest, files = fmu_build.source_hash(spec)
@@ -65,7 +65,7 @@ def test_build_without_a_compiler_fails_with_one_line_and_exit_1(tmp_path, monke
 
 def test_build_python_option_is_checked_and_recorded(tmp_path, monkeypatch, caplog, built_fmus):
     from cosim.cli import main
-    from cosim.fmu_build import read_build_info
+    from cosim.fmus.build import read_build_info
 
     with caplog.at_level(logging.ERROR):
         assert main(["build", "--out", str(tmp_path / "out"), "--python", str(tmp_path / "nowhere")]) == 1

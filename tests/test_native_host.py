@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import running_in_ci
 from native_host_support import (CONNECTIONS, CONTROLLER_PARAMETERS, PLANT_PARAMETERS, H, Config,
                                  compile_host, extract_fmus, paper_loop)
 
@@ -28,7 +29,7 @@ pytestmark = pytest.mark.fmu
 def _tool(name: str) -> str:
     path = shutil.which(name)
     if path is None:
-        if os.environ.get("CI"):
+        if running_in_ci():
             pytest.fail(f"{name} is needed for this test in CI")
         pytest.skip(f"{name} not installed")
     return path

@@ -204,7 +204,7 @@ def compile_launcher(out_file: Path) -> Path:
     command = [compiler, "-std=c11", "-O2", "-Wall", "-fPIC", "-shared", "-fvisibility=hidden",
                # no undefined symbols: the launcher must never need libpython from the host;
                # nodelete: stays loaded after dlclose (fmpy unloads at freeInstance) like pythonfmu's
-               # wrapper, so the adapters' atexit reset still finds it (plant_fmu/fmi_common.py)
+               # wrapper, so the adapters' atexit reset still finds it (fmu_common/fmi_base.py)
                "-Wl,--no-undefined", "-Wl,-z,nodelete", "-o", str(out_file), str(source), "-ldl", "-lpthread"]
     try:
         completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
