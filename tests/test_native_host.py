@@ -364,10 +364,11 @@ def test_twenty_runs_exit_cleanly_and_leave_no_process(host, fmus, tmp_path):
 def test_host_under_valgrind_has_no_invalid_access(host, fmus, tmp_path):
     valgrind = _tool("valgrind")
     config = _closed_loop(fmus).write(tmp_path / "loop.cfg", steps=400)
-    completed = _run(host, config, prefix=(valgrind, "--error-exitcode=99", "--track-fds=no"), timeout=900)
-    assert completed.returncode == 0, completed.stderr[-4000:]
-    assert "Invalid read" not in completed.stderr and "Invalid write" not in completed.stderr
-    assert "ERROR SUMMARY: 0 errors" in completed.stderr, completed.stderr[-4000:]
+    for mode in (("run",), ("state", "100", "50")):  # the closed loop, and state get/set/serialise
+        completed = _run(host, config, *mode, prefix=(valgrind, "--error-exitcode=99"), timeout=900)
+        assert completed.returncode == 0, completed.stderr[-4000:]
+        assert "Invalid read" not in completed.stderr and "Invalid write" not in completed.stderr
+        assert "ERROR SUMMARY: 0 errors" in completed.stderr, completed.stderr[-4000:]
 
 
 def test_host_exit_without_free_ends_the_workers(host, fmus, tmp_path):
