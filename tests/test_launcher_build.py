@@ -1,7 +1,6 @@
 """The build's part of the native launcher: hashed C sources, the compiler, the worker interpreter."""
 from __future__ import annotations
 
-import logging
 import os
 import shutil
 import sys
@@ -51,25 +50,23 @@ def test_the_fmu_ships_the_launcher_and_pythonfmus_wrapper(built_fmus):
         assert b"RNFC_FMU_PYTHON" in launcher and b"RNFC_FMU_PYTHON" not in wrapper
 
 
-def test_build_without_a_compiler_fails_with_one_line_and_exit_1(tmp_path, monkeypatch, caplog, built_fmus):
+def test_build_without_a_compiler_fails_with_one_line_and_exit_1(tmp_path, monkeypatch, capsys, built_fmus):
     from cosim.cli import main
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    with caplog.at_level(logging.ERROR):
-        assert main(["build", "--out", str(tmp_path / "out"), "--force"]) == 1
-    errors = [record.getMessage() for record in caplog.records if record.levelno >= logging.ERROR]
-    assert len(errors) == 1 and "\n" not in errors[0]
+    assert main(["build", "--out", str(tmp_path / "out"), "--force"]) == 1
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 1, errors
     assert "no C compiler" in errors[0] and "apt-get install gcc" in errors[0]
     assert not list((tmp_path / "out").glob("*.fmu"))
 
 
-def test_build_python_option_is_checked_and_recorded(tmp_path, monkeypatch, caplog, built_fmus):
+def test_build_python_option_is_checked_and_recorded(tmp_path, capsys, built_fmus):
     from cosim.cli import main
     from cosim.fmus.build import read_build_info
 
-    with caplog.at_level(logging.ERROR):
-        assert main(["build", "--out", str(tmp_path / "out"), "--python", str(tmp_path / "nowhere")]) == 1
-    assert "no executable file there" in caplog.text
+    assert main(["build", "--out", str(tmp_path / "out"), "--python", str(tmp_path / "nowhere")]) == 1
+    assert "no executable file there" in capsys.readouterr().err
 
     out = tmp_path / "fmus"
     assert main(["build", "--out", str(out)]) == 0
@@ -77,9 +74,13 @@ def test_build_python_option_is_checked_and_recorded(tmp_path, monkeypatch, capl
     other = tmp_path / "bin" / "python3"
     other.parent.mkdir()
     other.symlink_to(sys.executable)  # another path to a fit interpreter: the link is kept as given
+    capsys.readouterr()
     assert main(["build", "--out", str(out), "--python", str(other)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count(" built") == 2 and "skipped" not in printed, printed
     assert (out / "PendulumPlant.fmu").stat().st_mtime_ns != stamp  # not skipped as up to date
     with zipfile.ZipFile(out / "PendulumPlant.fmu") as archive:
         assert archive.read("resources/worker-python.txt").decode().strip() == str(other)
     assert read_build_info(out / "PendulumPlant.fmu")["worker_python"] == str(other)
     assert main(["build", "--out", str(out), "--python", str(other)]) == 0
+    assert capsys.readouterr().out.count("up to date, skipped") == 2

@@ -23,7 +23,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
-TOP_LEVEL = ("fmu_src", "fmu_common", "plant_fmu", "controller_fmu", "cosim")
+TOP_LEVEL = ("fmu_src", "fmu_common", "plant_fmu", "controller_fmu", "fmu_launcher", "cosim")
 
 
 def test_every_package_of_the_source_tree_is_listed():
@@ -37,6 +37,7 @@ def test_every_package_of_the_source_tree_is_listed():
     assert listed - {"cosim.experiments.configs"} == found
     assert setuptools["package-dir"] == {"cosim.experiments.configs": "experiments"}
     assert setuptools["package-data"]["cosim.experiments.configs"] == ["*.toml"]
+    assert setuptools["package-data"]["fmu_launcher"] == ["*.c", "*.h"]  # the launcher's C sources
     assert (ROOT / "experiments" / "paper.toml").is_file()
 
 
