@@ -495,6 +495,15 @@ def test_state_serialised_by_one_path_restores_in_the_other(fmus, monkeypatch):
         run(remote, 50, 5)  # move the worker on, then back from its own bytes into the local one
         local.setFMUstate(local.deSerializeFMUstate(remote_bytes))
         np.testing.assert_array_equal(run(local, 30, 20), ahead)
+        # outputs read after new inputs but before the step: the worker's cached reply is right
+        remote.setFMUstate(remote.deSerializeFMUstate(local.serializeFMUstate(local.getFMUstate())))
+        for slave in (local, remote):
+            slave.setReal([variables["u1"].valueReference, variables["u2"].valueReference], [40.0, -30.0])
+        np.testing.assert_array_equal(remote.getReal(outputs), local.getReal(outputs))
+        run(local, 50, 1), run(remote, 50, 1)
+        for slave in (local, remote):
+            slave.setReal([variables["u1"].valueReference], [-25.0])
+        np.testing.assert_array_equal(remote.getReal(outputs), local.getReal(outputs))
     finally:
         for slave in (local, remote):
             slave.terminate()
