@@ -20,14 +20,15 @@ versions of one FMU, from silently running each other's code, and the slave chec
 instantiate that the code it runs is its own bundle's.
 
 The source hash covers every file that goes into the FMU (the launcher's C sources and the
-worker included) plus this module, the project version and the pythonfmu version. A build whose hash matches the FMU already in the
-output folder is skipped; pythonfmu's own GUIDs change on every build, so the FMU file
-itself is never compared. The worker interpreter is not part of the hash (it is no source),
-but a build with another interpreter is not skipped.
+worker included) plus this module, the project version and the pythonfmu version. A build
+whose hash matches the FMU already in the output folder is skipped; pythonfmu's own GUIDs
+change on every build, so the FMU file itself is never compared. The worker interpreter is
+not part of the hash (it is no source), but a build with another interpreter is not skipped.
 """
 from __future__ import annotations
 
 import ast
+import copy
 import hashlib
 import json
 import logging
@@ -37,6 +38,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 import uuid
 import zipfile
 from dataclasses import dataclass
@@ -247,12 +249,17 @@ def _add_launcher(fmu: Path, *, model: str, launcher: Path, python: str) -> None
         names = source.namelist()
         if binary not in names:
             raise RuntimeError(f"pythonfmu wrote no {binary} into {fmu.name}")
-        for name in names:
-            data = source.read(name)
-            target.writestr(f"binaries/linux64/{model}_pythonfmu.so" if name == binary else name, data)
+        for info in source.infolist():
+            data = source.read(info)
+            if info.filename == binary:  # same entry (permission bits included), another name
+                info = copy.copy(info)
+                info.filename = f"binaries/linux64/{model}_pythonfmu.so"
+            target.writestr(info, data, compress_type=zipfile.ZIP_DEFLATED)
         target.write(launcher, binary)
         target.write(_package_dir("fmu_launcher") / "worker.py", f"resources/{WORKER_SCRIPT}")
-        target.writestr(f"resources/{WORKER_PYTHON_FILE}", python + "\n")
+        entry = zipfile.ZipInfo(f"resources/{WORKER_PYTHON_FILE}", date_time=time.localtime()[:6])
+        entry.external_attr = 0o100644 << 16  # a regular file, readable by all, like the others
+        target.writestr(entry, python + "\n", compress_type=zipfile.ZIP_DEFLATED)
     os.replace(rewritten, fmu)
 
 
