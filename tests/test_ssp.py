@@ -125,3 +125,55 @@ def test_ecos_runs_the_exported_package_as_our_jacobi_master(exported):
     expected = np.column_stack([ours[f"plant.{n}"][1:] for n in STATES])
     np.testing.assert_allclose(np.array(rows), expected, rtol=0, atol=1e-12)
     assert np.ptp(expected[:, 0]) > 1e-2  # the loop moved
+
+
+def _ecos_command_line_tool(tmp_path):
+    """ecos's own C++ command-line host, shipped in the ecospy wheel (made executable in a copy)."""
+    ecospy = _import_ecospy()
+    import shutil
+    from pathlib import Path
+
+    binaries = Path(ecospy.__file__).parent / "binaries"
+    folder = tmp_path / "ecos-bin"
+    folder.mkdir()
+    for name in ("ecos", "libecosc.so"):
+        shutil.copy2(binaries / name, folder / name)
+    (folder / "ecos").chmod(0o755)
+    return folder / "ecos"
+
+
+@pytest.mark.fmu
+def test_ecos_command_line_tool_runs_the_exported_package(exported, tmp_path):
+    """A native host (C++, no Python in the process) runs the package through the FMUs' launcher.
+
+    ecos writes its CSV with six decimals, so the comparison with our Jacobi run is to that
+    rounding (5e-7), not to 1e-12 as through ecospy above.
+    """
+    import csv
+    import subprocess
+
+    system, path, _ = exported
+    ecos = _ecos_command_line_tool(tmp_path)
+    work = tmp_path / "ecos-run"
+    work.mkdir()
+    stop = 1.0
+    process = subprocess.run(
+        [str(ecos), "simulate", "--path", str(path), "--stopTime", repr(stop), "--stepSize", repr(system.step_size),
+         "--parameterSet", PARAMETER_SET, "--noParallel"],
+        cwd=work, env={"PATH": "/usr/bin:/bin"}, capture_output=True, text=True, timeout=300)
+    assert process.returncode == 0, process.stdout[-2000:] + process.stderr[-2000:]
+    with open(work / f"{path.stem}.csv", newline="") as stream:
+        rows = list(csv.reader(stream))
+    header = [name.strip() for name in rows[0]]
+    table = np.array([[float(value) for value in row] for row in rows[1:]])
+    column = {name: table[:, i] for i, name in enumerate(header)}
+
+    ours = cosim.simulate(system.replace(stop_time=stop))
+    assert ours.completed, ours.error
+    times = column["time"]
+    index = np.rint(times / system.step_size).astype(int)
+    assert index[0] == 0 and len(index) >= round(stop / system.step_size) - 1
+    for name in STATES:
+        np.testing.assert_allclose(column[f"plant::{name}[REAL]"], ours[f"plant.{name}"][index], rtol=0, atol=6e-7,
+                                   err_msg=name)
+    assert column["controller::rho[REAL]"][0] == 0.12 and column["plant::m1[REAL]"][0] == 0.55
