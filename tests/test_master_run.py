@@ -119,9 +119,11 @@ def test_multi_rate(fmus, algorithm):
     assert result.completed and result.steps == 48
     xs, ys = expected_loop(algorithm=algorithm, order=("gain", "lag"), gain_multiple=4, steps=48)
     np.testing.assert_allclose(result["lag.x"], xs, rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(result["gain.y"], ys, rtol=1e-13, atol=1e-15)
-    # the gain stepped every 4th base step only
-    np.testing.assert_array_equal(result["gain.steps"], np.ceil(np.arange(49) / 4))
+    # between its communication points (every 4th base step) the gain's row holds what it
+    # reported at the last one, not its value at the end of the macro step still running
+    held = 4 * (np.arange(49) // 4)
+    np.testing.assert_allclose(result["gain.y"], ys[held], rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(result["gain.steps"], np.arange(49) // 4)
 
 
 def test_in_process_slave_matches_the_fmu(fmus, tmp_path):

@@ -65,21 +65,37 @@ def apply_overrides(system, args):
 
 
 def main(args: argparse.Namespace) -> int:
-    from .. import load_system, run_to_directory
-    from ._options import failure_line, prepare_output_dir
+    from ..master.api import RUN_SIGNALS
+    from ..master.execution import DeferredInterrupts
 
-    system = apply_overrides(load_system(args.config), args)
-    out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
-    prepare_output_dir(out)  # UsageError (exit 2) before anything runs
-    result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
+    # from here to the last byte of run.json, Ctrl-C, SIGTERM and SIGHUP only ask the run to
+    # stop: one during loading is taken before the first instance is made (status "interrupted")
+    with DeferredInterrupts(RUN_SIGNALS):
+        from .. import load_system, run_to_directory
+        from ._options import prepare_output_dir
+
+        system = apply_overrides(load_system(args.config), args)
+        out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
+        prepare_output_dir(out)  # UsageError (exit 2) before anything runs
+        result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
+        return _report(result, out)
+
+
+def _report(result, out: Path) -> int:
+    """Say how the run ended (one line; a note first for an early end) and return the exit status."""
+    from ._options import failure_line
+
     if result.completed:
+        if result.stopped_early is not None:  # not a failure, but not the planned end either: say so
+            print(f"rnfc-cosim run: completed early: {result.stopped_early}", file=sys.stderr)
         print(f"rnfc-cosim run: wrote {out / 'result.csv'} and {out / 'run.json'} "
-              f"({result.steps} steps, {len(result.data)} samples, {result.wall_time:.2f} s)")
+              f"({result.steps} steps, {result.sample_count} samples, {result.wall_time:.2f} s)")
         return 0
-    if len(result.data):
-        extent = f"{len(result.data)} samples, up to t = {result.data['time'][-1]:.9g} s"
+    if result.sample_count:
+        extent = f"{result.sample_count} samples, up to t = {result.last_time:.9g} s"
     else:
-        extent = "no samples: the run failed before the first one"
-    what = "interrupted" if result.interrupted else f"simulation failed: {failure_line(result.error)}"
-    print(f"rnfc-cosim run: {what}; partial results ({extent}) in {out}", file=sys.stderr)
+        extent = "no samples: the run stopped before the first one"
+    what = "interrupted" if result.interrupted else "simulation failed"
+    print(f"rnfc-cosim run: {what}: {failure_line(result.error)}; partial results ({extent}) in {out}",
+          file=sys.stderr)
     return 1

@@ -7,31 +7,94 @@
 """
 from __future__ import annotations
 
+import dataclasses
+import os
 import datetime
 import logging
+import signal
 import time as _time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from .errors import SimulationError
-from .execution import Execution
-from .observers import Observer, ProgressBar, TimeSeriesRecorder
-from .results import MANIFEST_FORMAT, SimulationResult, manifest, write_csv, write_manifest
 from .description import SystemDescription
+from .errors import ConfigError, SimulationError, SimulationTerminated
+from .execution import DeferredInterrupts, Execution, planned_sample_count
+from .observers import Observer, ProgressBar, TimeSeriesRecorder
+from .results import (MANIFEST_FORMAT, OutputLock, ResultStream, SimulationResult,
+                      check_output_folder, manifest, write_manifest)
 
-__all__ = ["simulate", "run_to_directory"]
+__all__ = ["simulate", "run_to_directory", "RUN_SIGNALS"]
 
 _log = logging.getLogger(__name__)
+
+#: the signals :func:`run_to_directory` takes as Ctrl-C: a request to stop after the step
+RUN_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    completed: bool
+    error: SimulationError | None
+    interrupted: bool
+    steps: int
+    wall_time: float
+    started_at: str
+    stopped_early: SimulationTerminated | None
+
+
+def _execute(system: SystemDescription, *, observers: Sequence[Observer], progress: bool | None,
+             signals: Sequence[int]) -> _Outcome:
+    """Open, initialise, run and close `system`, telling `observers`; never raises for the run.
+
+    The `signals` are deferred from before instantiation to the end of closing: one that
+    arrives is taken at the next safe point (after instantiation, after initialisation,
+    between base steps) as an interruption, never inside an FMU.
+    """
+    chain = list(observers)
+    if progress is not False:
+        chain.append(ProgressBar(enabled=None if progress is None else True))
+    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    start = _time.perf_counter()
+    error: SimulationError | None = None
+    interrupted = False
+    execution = Execution(system, observers=chain)
+    with DeferredInterrupts(signals) as interrupts:
+        try:
+            interrupts.check()
+            execution.open()
+            interrupts.check()
+            execution.initialize()
+            interrupts.check()
+            execution.run()
+        except SimulationError as exc:
+            error = exc
+            _log.info("%s", exc)
+        except KeyboardInterrupt:
+            interrupted = True
+            cause = interrupts.signal_name
+            error = SimulationError(f"interrupted by {cause}" if cause else "interrupted (KeyboardInterrupt)",
+                                    time=execution.time if execution.initialized else None)
+            _log.info("%s", error)
+        finally:
+            execution.close(error)
+    return _Outcome(completed=execution.finished and error is None, error=error,
+                    interrupted=interrupted, steps=execution.step_index,
+                    wall_time=_time.perf_counter() - start, started_at=started_at,
+                    stopped_early=execution.stopped_early)
 
 
 def simulate(system: SystemDescription, *, observers: Sequence[Observer] = (),
              progress: bool | None = False) -> SimulationResult:
-    """Co-simulate `system` and return the recorded samples.
+    """Co-simulate `system` and return the recorded samples in memory.
 
-    An FMU failure (status error, fatal or discard) or Ctrl-C stops the run; every
-    instance is still terminated (where FMI allows) and freed, and the result holds
-    the samples up to the last output point reached, with ``completed=False`` and the
-    reason in ``error``.  Configuration problems were caught when `system` was built.
+    An FMU failure (status error, fatal, or discard without fmi2Terminated) or Ctrl-C stops
+    the run; every instance is still terminated (where FMI allows) and freed, and the result
+    holds the samples up to the last output point reached, with ``completed=False`` and the
+    reason in ``error``.  An FMU that returns discard and then reports fmi2Terminated ends
+    the run as completed early (``stopped_early``).  Ctrl-C is taken between base steps and
+    after instantiation, never inside an FMU.  Configuration problems were caught when
+    `system` was built.
 
     Parameters
     ----------
@@ -46,60 +109,112 @@ def simulate(system: SystemDescription, *, observers: Sequence[Observer] = (),
     SimulationResult
     """
     recorder = TimeSeriesRecorder()
-    chain = [recorder, *observers]
-    if progress is not False:
-        chain.append(ProgressBar(enabled=None if progress is None else True))
-    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    start = _time.perf_counter()
-    error: SimulationError | None = None
-    interrupted = False
-    execution = Execution(system, observers=chain)
-    try:
-        execution.open()
-        execution.initialize()
-        execution.run()
-    except SimulationError as exc:
-        error = exc
-        _log.info("%s", exc)
-    except KeyboardInterrupt:
-        interrupted = True
-        error = SimulationError("interrupted (KeyboardInterrupt)", time=execution.time)
-        _log.info("%s", error)
-    finally:
-        execution.close(error)
-    wall_time = _time.perf_counter() - start
+    outcome = _execute(system, observers=[recorder, *observers], progress=progress,
+                       signals=(signal.SIGINT,))
+    columns = system.recorded_variables()
     if not recorder.columns:  # failed before the first sample: empty, with the planned columns
-        recorder.started(columns=system.recorded_variables(), sample_count=0, system=system)
-    return SimulationResult(data=recorder.data, completed=execution.finished and error is None,
-                            error=error, steps=execution.step_index, wall_time=wall_time,
-                            system=system, interrupted=interrupted, started_at=started_at)
+        recorder.started(columns=columns, sample_count=0, system=system)
+    data = recorder.data
+    return SimulationResult(completed=outcome.completed, error=outcome.error, steps=outcome.steps,
+                            wall_time=outcome.wall_time, system=system,
+                            interrupted=outcome.interrupted, started_at=outcome.started_at,
+                            sample_count=len(data),
+                            last_time=float(data["time"][-1]) if len(data) else None,
+                            columns=tuple(columns), stopped_early=outcome.stopped_early,
+                            recorded=data)
 
 
 def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
                      observers: Sequence[Observer] = (), progress: bool | None = False,
                      command: Sequence[str] | None = None) -> SimulationResult:
-    """:func:`simulate`, then write ``result.csv`` and ``run.json`` into `out_dir` atomically.
+    """Co-simulate `system`, streaming ``result.csv`` and writing ``run.json`` into `out_dir`.
 
-    The files are written also when the run failed or was interrupted; ``run.json``
-    then says ``"completed": false, "partial": true`` and gives the error.  While the
-    run goes on, ``run.json`` says ``"status": "running"`` and there is no ``result.csv``,
-    so a process that dies mid-run never leaves an earlier run's files looking current.
+    The life cycle of the folder (see docs/running.md):
+
+    1. the folder is checked before anything is loaded: it must be (or become) a writable
+       directory with room for the planned result; else ConfigError naming the rule;
+    2. an advisory lock on ``.cosim.lock`` is taken; a second run into the same folder
+       gets ConfigError naming the process that holds it;
+    3. ``run.json`` says ``"status": "running"`` (with this process's pid), and an earlier
+       ``result.csv`` is removed, so a run that dies never leaves an older result looking
+       current;
+    4. the samples are streamed to ``result.csv.partial``, flushed at least once a second;
+    5. when the run ends, however it ends, the file is synced and renamed ``result.csv``,
+       and ``run.json`` gets the final status (``completed``, ``failed`` or
+       ``interrupted``), the sha256 of ``result.csv`` and, for a run that an FMU ended
+       early, ``stopped_early``.
+
+    SIGINT, SIGTERM and SIGHUP are deferred from the first check to the last byte written:
+    the first asks the run to stop after the current step (status ``interrupted``), later
+    ones are ignored, so the files are never left half-written.  A process that is killed
+    (SIGKILL) or crashes leaves ``run.json`` saying ``running`` and its samples up to the
+    last flush in ``result.csv.partial``.
 
     Parameters
     ----------
+    system : SystemDescription
+    out_dir : str or Path
+        The output folder (created if missing).
+    observers : sequence of Observer
+        Extra observers, told after the result stream.
+    progress : bool or None
+        Progress bar on stderr: True always, False never, None when stderr is a terminal.
     command : sequence of str, optional
-        The command line, recorded in run.json.
+        The command line, recorded in run.json and in the lock file.
+
+    Returns
+    -------
+    SimulationResult
+        With ``recorded=None``: :attr:`~SimulationResult.data` reads the samples back from
+        ``result_path`` when asked.
+
+    Raises
+    ------
+    ConfigError
+        The folder is not a writable directory, has too little room, or another run holds it.
     """
     out = Path(out_dir)
-    # a process killed during the run (SIGKILL, out of memory) must not leave the files of
-    # an earlier run looking like this one's: say "running" first, and drop the old result
-    write_manifest(out / "run.json", {"format": MANIFEST_FORMAT, "status": "running",
-                                      "completed": False, "partial": True,
-                                      "command": None if command is None else list(command),
-                                      "files": {}})
-    (out / "result.csv").unlink(missing_ok=True)
-    result = simulate(system, observers=observers, progress=progress)
-    write_csv(out / "result.csv", result.data)
-    write_manifest(out / "run.json", manifest(result, command=command,
-                                              files={"result": "result.csv"}))
+    columns = system.recorded_variables()
+    with DeferredInterrupts(RUN_SIGNALS):
+        check_output_folder(out, rows=planned_sample_count(system), columns=len(columns))
+        with OutputLock(out, command=command):
+            stream = ResultStream(out / "result.csv", columns=columns)
+            write_manifest(out / "run.json", {
+                "format": MANIFEST_FORMAT, "status": "running", "completed": False, "partial": True,
+                "pid": os.getpid(),
+                "command": None if command is None else list(command),
+                "files": {"result": {"path": stream.partial_path.name}}})
+            (out / "result.csv").unlink(missing_ok=True)
+            try:
+                stream.open()
+            except OSError as exc:
+                raise ConfigError(f"cannot create {stream.partial_path.name} ({exc.strerror or exc}); "
+                                  "the output folder must be a writable directory", source=str(out)) from None
+            try:
+                outcome = _execute(system, observers=[stream, *observers], progress=progress,
+                                   signals=RUN_SIGNALS)
+            finally:
+                try:
+                    stream.close()
+                    write_error = None
+                except OSError as exc:
+                    write_error = exc
+            error, completed = outcome.error, outcome.completed
+            if write_error is not None and error is None:
+                error = SimulationError(f"cannot write {stream.partial_path}: {write_error}; "
+                                        "the samples up to the last flush are in it")
+                completed = False
+            result = SimulationResult(
+                completed=completed, error=error, steps=outcome.steps, wall_time=outcome.wall_time,
+                system=system, interrupted=outcome.interrupted, started_at=outcome.started_at,
+                sample_count=stream.sample_count, last_time=stream.last_time, columns=tuple(columns),
+                stopped_early=outcome.stopped_early, result_path=stream.final_path, recorded=None)
+            files = {"result": {"path": stream.final_path.name, "sha256": stream.sha256,
+                                "bytes": stream.bytes_written}}
+            try:
+                write_manifest(out / "run.json", manifest(result, command=command, files=files))
+            except OSError as exc:
+                _log.error("cannot write %s: %s", out / "run.json", exc)
+                result = dataclasses.replace(result, completed=False, error=SimulationError(
+                    f"cannot write {out / 'run.json'}: {exc}"))
     return result

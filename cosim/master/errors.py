@@ -91,6 +91,30 @@ class FMICallError(SimulationError):
                          instance=instance, time=time, log=log)
 
 
+class SimulationTerminated(CosimError):
+    """An instance ended the run before its stop time, as FMI 2.0 allows: not a failure.
+
+    Raised by a slave whose ``fmi2DoStep`` returned fmi2Discard and which then reported
+    ``fmi2GetBooleanStatus(fmi2Terminated) = fmi2True``; the execution ends the run there
+    as completed early.
+
+    Parameters
+    ----------
+    reason : str
+        Why the run ended.
+    instance : str
+        The instance that ended it.
+    time : float
+        The time (s) it reached: its ``fmi2LastSuccessfulTime`` when it reports one.
+    """
+
+    def __init__(self, reason: str, *, instance: str, time: float):
+        self.instance = instance
+        self.time = time
+        self.reason = reason
+        super().__init__(f"instance '{instance}', t = {time:.9g} s: {reason}")
+
+
 class ValidationFailure(CosimError):
     """A result trace does not match its reference (exit status 1)."""
 

@@ -33,12 +33,12 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .algorithms import Algorithm, make_algorithm
-from .errors import SimulationError
+from .errors import SimulationError, SimulationTerminated
 from .observers import Observer
 from .slaves import FMUSlave, InProcessSlave, Slave, value_dtype
 from .description import SystemDescription
 
-__all__ = ["Execution", "InstanceRuntime"]
+__all__ = ["Execution", "InstanceRuntime", "DeferredInterrupts", "planned_sample_count"]
 
 _log = logging.getLogger(__name__)
 
@@ -118,13 +118,17 @@ class Execution:
         self.initialized = False
         self.finished = False
         self.failed = False
+        #: set when an instance ended the run early (fmi2Discard, then fmi2Terminated = true)
+        self.stopped_early: SimulationTerminated | None = None
         self.slaves: dict[str, Slave] = {}
         self._runtimes: list[InstanceRuntime] = []
         self._opened = False
         self._closed = False
         self._notified_start = False
         self._row = np.zeros(len(self.columns))
-        self._record_reads: list[tuple[Callable[[], None], np.ndarray, np.ndarray]] = []
+        # (getter, scratch, row columns, step multiple of the instance)
+        self._record_reads: list[tuple[Callable[[], None], np.ndarray, np.ndarray, int]] = []
+        self._held_reads: tuple = ()
         self._exchange: dict[str, np.ndarray] = {}
 
     # -- time ----------------------------------------------------------------------------
@@ -248,10 +252,19 @@ class Execution:
             var = system.variable(qualified)
             reads.setdefault((qualified.split(".", 1)[0], var.type), []).append(
                 (var.value_reference, column))
+        every = system.output_every
+        held = []
         for (name, var_type), pairs in reads.items():
             scratch = np.zeros(len(pairs), dtype=value_dtype(var_type))
             getter = self.slaves[name].make_getter(var_type, [vr for vr, _ in pairs], scratch)
-            self._record_reads.append((getter, scratch, np.array([c for _, c in pairs], dtype=np.intp)))
+            multiple = runtimes[name].multiple
+            self._record_reads.append((getter, scratch, np.array([c for _, c in pairs], dtype=np.intp),
+                                       multiple))
+            if multiple > 1 and every % multiple:
+                # some of this instance's communication points are not output points, yet a later
+                # output point inside its next macro step shows what it reported there
+                held.append((getter, multiple))
+        self._held_reads = tuple(held)
 
     def initialize(self) -> None:
         """Run the initialisation protocol (module docstring) and record the first sample."""
@@ -305,17 +318,42 @@ class Execution:
             "is there an algebraic loop without a fixed point?", time=self.system.start_time)
 
     def _planned_samples(self) -> int:
-        every = self.system.output_every
-        return 1 + self.step_count // every + (1 if self.step_count % every else 0)
+        return planned_sample_count(self.system)
 
-    def _record(self, k: int) -> None:
+    def _record(self, k: int, *, time: float | None = None, final: bool = False) -> None:
+        """Read the recorded variables after base step `k` and tell the observers.
+
+        An instance stepping every ``M > 1`` base steps is read only at its own communication
+        points (``k % M == 0``, and at the end): between them the row repeats the values it
+        reported at the last one, the values it holds (and that its connections carry) while
+        its macro step runs, as libcosim records them.  Reading it at ``k`` would give its
+        values at the end of the macro step that ``k`` lies in, a time still to come.
+        """
         row = self._row
-        for getter, scratch, columns in self._record_reads:
-            getter()
+        final = final or k >= self.step_count
+        for getter, scratch, columns, multiple in self._record_reads:
+            if multiple == 1 or final or k % multiple == 0:
+                getter()
             row[columns] = scratch
-        time = self.time_at(k)
+        if time is None:
+            time = self.time_at(k)
         for observer in self.observers:
             observer.sampled(k, time, row)
+
+    def _read_held(self, k: int) -> None:
+        """At a base step that is no output point: read the slow instances whose communication point it is."""
+        for getter, multiple in self._held_reads:
+            if k % multiple == 0:
+                getter()
+
+    def _end_early(self, k: int, stop: SimulationTerminated) -> None:
+        """Base step `k` was the last: an instance ended the run (fmi2Terminated) during it."""
+        self.stopped_early = stop
+        self.step_index = k + 1
+        _log.info("%s", stop)
+        # the results include that last step, labelled with the time the instance reached
+        self._record(k + 1, time=stop.time, final=True)
+        self.finished = True
 
     def step(self) -> bool:
         """Take one base step; return False when the run has reached its stop time."""
@@ -326,35 +364,52 @@ class Execution:
             return False
         try:
             self.algorithm.step(k, self.system.start_time + k * self.system.step_size)
+        except SimulationTerminated as stop:
+            self._end_early(k, stop)
+            return False
         except SimulationError:
             self.failed = True
             raise
         self.step_index = k + 1
         if self.step_index % self.system.output_every == 0 or self.step_index == self.step_count:
             self._record(self.step_index)
+        elif self._held_reads:
+            self._read_held(self.step_index)
         if self.step_index == self.step_count:
             self.finished = True
         return not self.finished
 
     def run(self) -> None:
-        """Step until the stop time (raises SimulationError on an FMU failure)."""
+        """Step until the stop time, or until an instance ends the run early.
+
+        Raises SimulationError on an FMU failure, and KeyboardInterrupt (between two base
+        steps, never inside an FMU) after SIGINT, or after any other signal that an
+        enclosing :class:`DeferredInterrupts` defers.
+        """
         if not self.initialized:
             self.initialize()
         # the loop of :meth:`step`, inlined: it runs once per base step
         algorithm_step = self.algorithm.step
         start, h = self.system.start_time, self.system.step_size
         every, count = self.system.output_every, self.step_count
+        read_held = self._read_held if self._held_reads else None
         k = self.step_index
         try:
-            with _DeferredInterrupt() as interrupt:
+            with DeferredInterrupts() as interrupts:
+                pending = interrupts.pending
                 while k < count:
-                    if interrupt.requested:
-                        raise KeyboardInterrupt
+                    if pending.signal is not None:
+                        interrupts.check()
                     algorithm_step(k, start + k * h)
                     k += 1
                     self.step_index = k
                     if k % every == 0 or k == count:
                         self._record(k)
+                    elif read_held is not None:
+                        read_held(k)
+        except SimulationTerminated as stop:
+            self._end_early(k, stop)
+            return
         except SimulationError:
             self.failed = True
             raise
@@ -377,37 +432,102 @@ class Execution:
                     _log.warning("instance '%s': freeing failed: %s", name, exc)
 
 
-class _DeferredInterrupt:
-    """While active, Ctrl-C (SIGINT) sets `requested` instead of raising at once.
+class _Pending:
+    """The signal that asked the run to stop (None: none yet), shared by nested guards."""
 
-    FMUs made with pythonfmu run in this interpreter: a KeyboardInterrupt raised while
-    one of them executes would surface inside the FMU and come back as fmi2Fatal, so the
-    run would be reported as an FMU failure and that FMU could be neither terminated nor
-    safely freed.  :meth:`Execution.run` checks the flag between base steps and raises
-    KeyboardInterrupt from the master's own code instead.  A second Ctrl-C raises at once.
-    Only Python's default handler in the main thread is replaced; a handler the caller
-    installed (a notebook's, say) is left alone.
-    """
+    __slots__ = ("signal",)
 
     def __init__(self):
-        self.requested = False
-        self._previous = None
+        self.signal: int | None = None
 
-    def __enter__(self) -> "_DeferredInterrupt":
-        if (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+class DeferredInterrupts:
+    """While active, the listed signals ask the run to stop instead of stopping it at once.
+
+    FMUs made with pythonfmu run in this interpreter: a KeyboardInterrupt raised while one
+    of them executes (instantiation imports its modules, a step runs its code) surfaces
+    inside the FMU and comes back as fmi2Fatal, so the run would be reported as an FMU
+    failure and that FMU could be neither terminated nor safely freed.  A signal received
+    while a guard is active only records itself; :meth:`check`, called by the master
+    between phases and between base steps, raises KeyboardInterrupt from the master's own
+    code.  Further signals are noted and ignored, so that nothing interrupts the writing
+    of results (Ctrl-\\, SIGQUIT, still ends the process at once).
+
+    Guards nest: an inner guard shares the outer one's request, so that a signal deferred
+    by :func:`~cosim.master.api.run_to_directory` (SIGINT, SIGTERM, SIGHUP) stops the
+    execution's loop.  Only a signal whose handler is the default (Python's
+    ``default_int_handler`` for SIGINT, ``SIG_DFL`` otherwise) is taken over, and only in
+    the main thread: a handler the caller installed (a notebook's, say) is left alone.
+
+    Parameters
+    ----------
+    signals : sequence of signal numbers
+        The signals to defer; SIGINT by default.
+    """
+
+    _threads = threading.local()  # per thread: the stack of active guards
+
+    def __init__(self, signals: Sequence[int] = (signal.SIGINT,)):
+        self.signals = tuple(signals)
+        self.pending = _Pending()
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> "DeferredInterrupts":
+        stack = self._active()
+        if stack:
+            self.pending = stack[-1].pending
+        stack.append(self)
+        if threading.current_thread() is threading.main_thread():
+            for number in self.signals:
+                current = signal.getsignal(number)
+                default = signal.default_int_handler if number == signal.SIGINT else signal.SIG_DFL
+                if current is default:
+                    self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        _log.warning("interrupt: stopping after this step (press Ctrl-C again to stop at once)")
+        name = signal.Signals(signum).name
+        if self.pending.signal is None:
+            self.pending.signal = signum
+            _log.warning("%s: stopping after this step; the results so far are kept", name)
+        else:
+            _log.warning("%s: already stopping (the results are being written); "
+                         "Ctrl-\\ (SIGQUIT) ends the process at once", name)
+
+    @property
+    def requested(self) -> bool:
+        """Whether a deferred signal asked the run to stop."""
+        return self.pending.signal is not None
+
+    @property
+    def signal_name(self) -> str | None:
+        """The name of the signal that asked the run to stop (``SIGINT``, ...), or None."""
+        return None if self.pending.signal is None else signal.Signals(self.pending.signal).name
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if a deferred signal asked the run to stop."""
+        if self.pending.signal is not None:
+            raise KeyboardInterrupt(self.signal_name)
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+        self._previous.clear()
+        stack = self._active()
+        if stack and stack[-1] is self:
+            stack.pop()
+
+    @classmethod
+    def _active(cls) -> list:
+        if not hasattr(cls._threads, "stack"):
+            cls._threads.stack = []
+        return cls._threads.stack
+
+
+def planned_sample_count(system: SystemDescription) -> int:
+    """Samples a complete run of `system` records: t0, every output interval, and the end."""
+    every, count = system.output_every, system.base_step_count
+    return 1 + count // every + (1 if count % every else 0)
 
 
 _EXTRACTED: dict[tuple[str, str | None], str] = {}

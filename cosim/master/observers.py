@@ -34,29 +34,48 @@ class Observer:
 
 
 class TimeSeriesRecorder(Observer):
-    """Keeps every sample in a preallocated array; :attr:`data` is a structured array.
+    """Keeps every sample in memory; :attr:`data` is a structured array.
 
     The structured array has a float64 field ``time`` (s) and one float64 field per
-    recorded ``instance.variable`` (Integer and Boolean values as floats).
+    recorded ``instance.variable`` (Integer and Boolean values as floats).  Storage grows
+    as samples arrive (at most :attr:`INITIAL_ROWS` rows at first, then doubling), so a
+    run planned for far more samples than memory holds fails only if it gets there, and
+    an interrupted one costs what it recorded.
     """
+
+    #: rows allocated at the start, at most (then the storage doubles when full)
+    INITIAL_ROWS = 65536
 
     def __init__(self):
         self.columns: tuple[str, ...] = ()
         self._values = np.zeros((0, 1))
         self._count = 0
+        self._planned = 0
 
     def started(self, *, columns, sample_count, system) -> None:
         self.columns = tuple(columns)
-        self._values = np.empty((sample_count, len(self.columns) + 1))
+        self._planned = sample_count
+        self._values = np.empty((max(1, min(sample_count, self.INITIAL_ROWS)), len(self.columns) + 1))
         self._count = 0
 
     def sampled(self, step, time, values) -> None:
-        if self._count == self._values.shape[0]:  # more samples than planned: grow (rare)
-            self._values = np.concatenate([self._values, np.empty_like(self._values)])
+        if self._count == self._values.shape[0]:
+            # double, but not past the planned count while it is still ahead (an early end or
+            # a forced last sample can add one row past the plan)
+            rows = self._values.shape[0]
+            grown = min(2 * rows, self._planned) if self._planned > rows else rows + max(1, rows // 2)
+            bigger = np.empty((grown, self._values.shape[1]))
+            bigger[:rows] = self._values
+            self._values = bigger
         row = self._values[self._count]
         row[0] = time
         row[1:] = values
         self._count += 1
+
+    @property
+    def capacity(self) -> int:
+        """Rows allocated so far."""
+        return self._values.shape[0]
 
     @property
     def sample_count(self) -> int:

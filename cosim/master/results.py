@@ -1,47 +1,62 @@
 """Simulation results and the files that hold them: ``result.csv`` and ``run.json``.
 
-Both files are written atomically: to a temporary file in the same directory,
-flushed and synced, then renamed over the target, so that a crash never leaves
-a truncated file that looks complete.
+``run.json`` is written atomically: to a temporary file in the same directory,
+flushed and synced, then renamed over the target.  ``result.csv`` is streamed
+while the run goes on (:class:`ResultStream`): it is written as
+``result.csv.partial``, flushed at least once a second, and renamed to
+``result.csv`` when the run ends, so a file called ``result.csv`` is always
+whole, and a killed run leaves its samples up to the last flush readable.
+An advisory lock (:class:`OutputLock`) keeps a second run out of the folder.
 """
 from __future__ import annotations
 
 import datetime
-import io
+import errno
+import fcntl
+import hashlib
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
-from dataclasses import dataclass
+import threading
+import time as _time
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from .errors import SimulationError
+from .errors import ConfigError, SimulationError, SimulationTerminated
+from .observers import Observer
 
 __all__ = ["SimulationResult", "write_csv", "read_csv", "write_manifest", "manifest",
-           "atomic_write_bytes", "MANIFEST_FORMAT"]
+           "atomic_write_bytes", "format_rows", "ResultStream", "OutputLock",
+           "check_output_folder", "estimated_result_bytes", "MANIFEST_FORMAT", "LOCK_NAME"]
 
-#: version of the run.json layout
-MANIFEST_FORMAT = 1
+#: version of the run.json layout (2: streamed result with its sha256, pid, stopped_early)
+MANIFEST_FORMAT = 2
+#: the advisory lock file in an output folder
+LOCK_NAME = ".cosim.lock"
+#: the widest a value can print with ``%.17g`` (``-2.2250738585072014e-308``) plus its comma
+MAX_VALUE_BYTES = 25
+#: room kept for run.json and the lock file on top of the estimated result
+MANIFEST_RESERVE_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """What :func:`cosim.simulate` returns.
+    """What :func:`cosim.simulate` and :func:`cosim.run_to_directory` return.
 
     Attributes
     ----------
-    data : numpy structured array, shape (samples,)
-        Field ``time`` (s) and one float64 field per recorded ``instance.variable``;
-        the samples up to the last output point reached (all of them when completed).
     completed : bool
-        Whether the run reached its stop time.
+        Whether the run reached its end: its stop time, or an instance that ended it early
+        as FMI allows (then `stopped_early` says where and why).
     error : SimulationError or None
-        Why it did not (an FMU failure or an interruption).
+        Why it did not complete (an FMU failure, a write failure or an interruption).
     steps : int
         Base steps taken.
     wall_time : float
@@ -49,12 +64,25 @@ class SimulationResult:
     system : SystemDescription
         What was run.
     interrupted : bool
-        True when the run was stopped by KeyboardInterrupt (Ctrl-C).
+        True when the run was stopped by a signal (Ctrl-C; for run_to_directory also
+        SIGTERM and SIGHUP).
     started_at : str
         UTC start time, ISO 8601.
+    sample_count : int
+        Samples recorded.
+    last_time : float or None
+        Time (s) of the last sample.
+    columns : tuple of str
+        The recorded ``instance.variable`` names, in column order.
+    stopped_early : SimulationTerminated or None
+        The instance, time and reason when an instance ended the run before its stop time.
+    result_path : Path or None
+        The CSV file that holds the samples (run_to_directory), else None.
+    recorded : numpy structured array or None
+        The samples held in memory (simulate), or None when they were streamed to
+        `result_path`; read them through :attr:`data`.
     """
 
-    data: np.ndarray
     completed: bool
     error: SimulationError | None
     steps: int
@@ -62,14 +90,33 @@ class SimulationResult:
     system: Any
     interrupted: bool = False
     started_at: str = ""
+    sample_count: int = 0
+    last_time: float | None = None
+    columns: tuple[str, ...] = ()
+    stopped_early: SimulationTerminated | None = None
+    result_path: Path | None = None
+    recorded: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def partial(self) -> bool:
         return not self.completed
 
     @property
-    def columns(self) -> tuple[str, ...]:
-        return tuple(self.data.dtype.names[1:])
+    def data(self) -> np.ndarray:
+        """The samples, shape (sample_count,): fields ``time`` (s) and the columns.
+
+        For a streamed result this reads `result_path` on first use (and keeps it).
+        """
+        if self.recorded is not None:
+            return self.recorded
+        cached = self.__dict__.get("_loaded")
+        if cached is None:
+            if self.result_path is not None:
+                cached = read_csv(self.result_path)
+            else:
+                cached = np.empty(0, dtype=[(name, np.float64) for name in ("time", *self.columns)])
+            self.__dict__["_loaded"] = cached  # frozen: cache beside the fields
+        return cached
 
     def __getitem__(self, name: str) -> np.ndarray:
         """The column `name` (``time`` or ``instance.variable``)."""
@@ -103,26 +150,300 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
         raise
 
 
+def format_rows(matrix: np.ndarray) -> bytes:
+    """CSV rows of a 2-D float array: ``%.17g`` (exact round trip), comma-separated.
+
+    The same text as ``np.savetxt(..., fmt="%.17g", delimiter=",")``, without its per-row
+    Python call.
+    """
+    if not len(matrix):
+        return b""
+    row_format = ",".join(["%.17g"] * matrix.shape[1]) + "\n"
+    return "".join([row_format % tuple(row) for row in matrix.tolist()]).encode("ascii")
+
+
+def _header(names: Sequence[str]) -> bytes:
+    return (",".join(names) + "\n").encode("utf-8")
+
+
 def write_csv(path: Path, data: np.ndarray) -> None:
-    """Write a structured array as CSV: a header of field names, then rows (``%.17g``)."""
-    text = io.StringIO()
+    """Write a structured array as CSV, atomically: a header of field names, then rows (``%.17g``)."""
     names = data.dtype.names
-    text.write(",".join(names) + "\n")
-    if len(data):
-        matrix = np.column_stack([data[name] for name in names])
-        np.savetxt(text, matrix, delimiter=",", fmt="%.17g")
-    atomic_write_bytes(path, text.getvalue().encode("utf-8"))
+    matrix = np.column_stack([data[name] for name in names]) if len(data) else np.empty((0, len(names)))
+    atomic_write_bytes(path, _header(names) + format_rows(matrix))
 
 
 def read_csv(path: Path) -> np.ndarray:
-    """Read a result.csv back into a structured array (fields as in the header)."""
-    with open(path, encoding="utf-8") as stream:
-        names = stream.readline().strip().split(",")
-        matrix = np.loadtxt(stream, delimiter=",", ndmin=2)
+    """Read a result.csv (or a result.csv.partial) back into a structured array.
+
+    A partial file whose writer was killed can end in a row cut short: a last line
+    without its newline is left out.
+    """
+    with open(path, "rb") as stream:
+        payload = stream.read()
+    header, _, body = payload.partition(b"\n")
+    names = header.decode("utf-8").strip().split(",")
+    if body and not body.endswith(b"\n"):
+        body = body[:body.rfind(b"\n") + 1]
+    matrix = (np.loadtxt(body.decode("ascii").splitlines(), delimiter=",", ndmin=2)
+              if body.strip() else np.empty((0, len(names))))
     out = np.empty(matrix.shape[0], dtype=[(name, np.float64) for name in names])
     for i, name in enumerate(names):
         out[name] = matrix[:, i] if matrix.size else []
     return out
+
+
+def estimated_result_bytes(*, rows: int, columns: int) -> int:
+    """An upper bound (bytes) of a result.csv of `rows` samples of `columns` values besides time."""
+    return rows * (columns + 1) * MAX_VALUE_BYTES
+
+
+def check_output_folder(out: Path, *, rows: int, columns: int) -> None:
+    """Check that `out` is (or can be made) a writable folder with room for the planned result.
+
+    Raises
+    ------
+    ConfigError
+        Naming the folder and the rule: not a folder, not writable, or too little free
+        space for `rows` x `columns` (at most :data:`MAX_VALUE_BYTES` bytes a value).
+    """
+    out = Path(out)
+    where = str(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError("is not a folder; the output folder must be a directory (created if missing)",
+                          source=where)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create the output folder ({exc.strerror or exc}); "
+                          "the output folder must be a writable directory", source=where) from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ConfigError("the output folder is not writable; it must be a writable directory",
+                          source=where)
+    needed = estimated_result_bytes(rows=rows, columns=columns) + MANIFEST_RESERVE_BYTES
+    free = shutil.disk_usage(out).free
+    if free < needed:
+        raise ConfigError(
+            f"the planned result needs up to {needed / 1e6:.1f} MB ({rows} rows x {columns + 1} "
+            f"columns, at most {MAX_VALUE_BYTES} bytes a value, and 1 MB for run.json) but "
+            f"{free / 1e6:.1f} MB are free; the output folder must have room for the planned "
+            "result (record fewer variables, or a longer output_interval)", source=where)
+
+
+class OutputLock:
+    """An advisory lock (``fcntl.flock``) on an output folder: one run writes there at a time.
+
+    The lock is held on the file :data:`LOCK_NAME` in the folder, which holds the owner's
+    pid and command.  The kernel drops the lock when the process ends, however it ends
+    (SIGKILL included), so a stale file never blocks a later run.  The file itself stays.
+
+    Parameters
+    ----------
+    out : Path
+        The output folder (it must exist).
+    command : sequence of str, optional
+        Written into the lock file, for the message another run shows.
+    """
+
+    def __init__(self, out: Path, *, command: Sequence[str] | None = None):
+        self.path = Path(out) / LOCK_NAME
+        self.command = list(command) if command is not None else None
+        self._fd: int | None = None
+
+    def acquire(self) -> "OutputLock":
+        """Take the lock, or raise ConfigError naming the process that holds it."""
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        except OSError as exc:
+            raise ConfigError(f"cannot create the lock file {LOCK_NAME} ({exc.strerror or exc}); "
+                              "the output folder must be a writable directory",
+                              source=str(self.path.parent)) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            owner = _read_lock_owner(fd)
+            os.close(fd)
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise ConfigError(f"cannot lock {LOCK_NAME} ({exc.strerror or exc})",
+                                  source=str(self.path.parent)) from None
+            raise ConfigError(
+                f"another run is writing to this output folder ({owner}); one run per output "
+                f"folder at a time (advisory lock on {LOCK_NAME}): wait for it, or choose another --out",
+                source=str(self.path.parent)) from None
+        owner = {"pid": os.getpid(), "command": self.command,
+                 "started_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(owner) + "\n").encode("utf-8"), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        """Empty the lock file and drop the lock (idempotent)."""
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            os.ftruncate(fd, 0)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)  # closing drops the flock
+
+    def __enter__(self) -> "OutputLock":
+        return self.acquire()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.release()
+
+
+def _read_lock_owner(fd: int) -> str:
+    try:
+        text = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        owner = json.loads(text)
+        pid = owner["pid"]
+        command = " ".join(owner.get("command") or ())
+        since = owner.get("started_at")
+        return f"pid {pid}" + (f", since {since}" if since else "") + (f": {command}" if command else "")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "a process that left no pid in the lock file"
+
+
+class ResultStream(Observer):
+    """Streams the samples to ``<name>.partial`` while the run goes on; renames it at the end.
+
+    Samples are kept in a buffer of at most :attr:`chunk_rows` rows; the buffer is written
+    when it is full and, by a background thread, at least every `flush_interval` seconds of
+    wall time, so memory stays bounded whatever the run length and a killed process (SIGKILL,
+    a crashing FMU) leaves its samples up to the last flush in the partial file.  Each write
+    is one ``os.write`` of whole rows.  :meth:`close` writes the rest, syncs the file and
+    renames it to its final name.  The sha256 of everything written is kept as it goes.
+
+    Parameters
+    ----------
+    path : Path
+        The final file, e.g. ``out/result.csv``; it is written as ``out/result.csv.partial``.
+    columns : sequence of str
+        The recorded ``instance.variable`` names (after ``time``).
+    flush_interval : float
+        Seconds of wall time between two flushes at most.
+    chunk_rows : int
+        Rows buffered at most.
+    """
+
+    def __init__(self, path: Path, *, columns: Sequence[str], flush_interval: float = 1.0,
+                 chunk_rows: int = 4096):
+        self.path = Path(path)
+        self.partial_path = self.path.with_name(self.path.name + ".partial")
+        self.columns = tuple(columns)
+        self.flush_interval = flush_interval
+        self.chunk_rows = chunk_rows
+        self.sample_count = 0
+        self.last_time: float | None = None
+        self.bytes_written = 0
+        self.flushes = 0
+        self._sha256 = hashlib.sha256()
+        self._buffer = np.empty((chunk_rows, len(self.columns) + 1))
+        self._buffered = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fd: int | None = None
+        self._write_error: OSError | None = None
+        self.final_path: Path | None = None
+
+    # -- file --------------------------------------------------------------------------
+    def open(self) -> None:
+        """Create the partial file (replacing an old one) with its header; start the flusher."""
+        self.partial_path.unlink(missing_ok=True)
+        self._fd = os.open(self.partial_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
+        self._write(_header(("time", *self.columns)))
+        self._thread = threading.Thread(target=self._flush_periodically, name="cosim-result-flush",
+                                        daemon=True)
+        self._thread.start()
+
+    def _write(self, payload: bytes) -> None:
+        view = memoryview(payload)
+        while view:
+            written = os.write(self._fd, view)
+            view = view[written:]
+        self._sha256.update(payload)
+        self.bytes_written += len(payload)
+
+    def _flush_locked(self) -> None:
+        if not self._buffered or self._write_error is not None:
+            return
+        rows = self._buffer[:self._buffered]
+        self._buffered = 0
+        try:
+            self._write(format_rows(rows))
+        except OSError as exc:
+            self._write_error = exc
+        self.flushes += 1
+
+    def _flush_periodically(self) -> None:
+        while not self._stop.wait(self.flush_interval):
+            with self._lock:
+                self._flush_locked()
+
+    def flush(self) -> None:
+        """Write the buffered rows now."""
+        with self._lock:
+            self._flush_locked()
+
+    @property
+    def sha256(self) -> str:
+        """Hex sha256 of the bytes written so far (of the whole file once closed)."""
+        return self._sha256.hexdigest()
+
+    # -- observer ----------------------------------------------------------------------
+    def started(self, *, columns, sample_count, system) -> None:
+        if tuple(columns) != self.columns:
+            raise ValueError(f"ResultStream: columns {tuple(columns)} differ from {self.columns}")
+
+    def sampled(self, step, time, values) -> None:
+        if self._write_error is not None:
+            raise SimulationError(f"cannot write {self.partial_path.name}: {self._write_error}; "
+                                  "the samples up to the last flush are in it", time=time)
+        with self._lock:
+            row = self._buffer[self._buffered]
+            row[0] = time
+            row[1:] = values
+            self._buffered += 1
+            if self._buffered == self.chunk_rows:
+                self._flush_locked()
+        self.sample_count += 1
+        self.last_time = time
+
+    def finished(self, *, steps, completed, error) -> None:
+        self.flush()
+
+    def close(self) -> Path:
+        """Write the rest, sync, close and rename to the final name; return the file's path.
+
+        After a write failure the file keeps its ``.partial`` name (it may lack rows),
+        and OSError is raised.
+        """
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+        if self._fd is None:
+            return self.final_path
+        self.flush()
+        fd, self._fd = self._fd, None
+        try:
+            if self._write_error is None:
+                os.fsync(fd)
+        except OSError as exc:
+            self._write_error = exc
+        finally:
+            os.close(fd)
+        if self._write_error is not None:
+            self.final_path = self.partial_path
+            raise self._write_error
+        os.replace(self.partial_path, self.path)
+        self.final_path = self.path
+        return self.path
 
 
 def _version(package: str) -> str | None:
@@ -132,8 +453,14 @@ def _version(package: str) -> str | None:
         return None
 
 
+def _status(result: SimulationResult) -> str:
+    if result.completed:
+        return "completed"
+    return "interrupted" if result.interrupted else "failed"
+
+
 def manifest(result: SimulationResult, *, command: Sequence[str] | None = None,
-             files: dict[str, str] | None = None) -> dict[str, Any]:
+             files: dict[str, Any] | None = None) -> dict[str, Any]:
     """The run.json content for `result` (JSON-safe)."""
     system = result.system
     fmus = []
@@ -148,13 +475,21 @@ def manifest(result: SimulationResult, *, command: Sequence[str] | None = None,
             "generation_tool": spec.model.generation_tool,
         })
     error = result.error
+    early = result.stopped_early
+    if result.recorded is not None:
+        samples = int(len(result.recorded))
+        last_time = float(result.recorded["time"][-1]) if samples else None
+        columns = list(result.recorded.dtype.names)
+    else:
+        samples, last_time, columns = result.sample_count, result.last_time, ["time", *result.columns]
     return {
         "format": MANIFEST_FORMAT,
-        "status": ("completed" if result.completed
-                   else "interrupted" if result.interrupted else "failed"),
+        "status": _status(result),
         "completed": result.completed,
         "partial": not result.completed,
         "interrupted": result.interrupted,
+        "stopped_early": None if early is None else {
+            "instance": early.instance, "time": early.time, "reason": early.reason},
         "error": None if error is None else {
             "type": type(error).__name__, "message": str(error),
             "instance": getattr(error, "instance", None), "time": getattr(error, "time", None),
@@ -163,16 +498,17 @@ def manifest(result: SimulationResult, *, command: Sequence[str] | None = None,
         },
         "steps": result.steps,
         "planned_steps": system.base_step_count,
-        "samples": int(len(result.data)),
-        "last_time": float(result.data["time"][-1]) if len(result.data) else None,
+        "samples": samples,
+        "last_time": last_time,
         "wall_time_s": result.wall_time,
         "started_at": result.started_at,
         "written_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "pid": os.getpid(),
         "command": list(command) if command is not None else None,
         "config_source": system.source,
         "configuration": system.to_dict(),
         "fmus": fmus,
-        "columns": list(result.data.dtype.names),
+        "columns": columns,
         "files": files or {},
         "tools": {
             "rnfc-cosim": _version("rnfc-cosim"), "fmpy": _version("fmpy"),

@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .errors import FMICallError, SimulationError
+from .errors import FMICallError, SimulationError, SimulationTerminated
 from .model_info import ModelInfo, VariableInfo
 
 __all__ = ["Slave", "FMUSlave", "InProcessSlave", "STATUS_NAMES", "value_dtype", "LOG_LINES_KEPT"]
@@ -212,6 +212,33 @@ class FMUSlave(Slave):
             self.logger.warning("log messages are passed unformatted: %s", exc)
         return callbacks
 
+    def _step_refused(self, status: int, current_time: float, step_size: float) -> None:
+        """fmi2DoStep returned `status` > warning: the run ends early, or fails.
+
+        After fmi2Discard an FMU may report ``fmi2Terminated = true``: it wants the
+        simulation to end (FMI 2.0, sec. 4.2.3), as the Modelica Reference-FMUs' Stair does.
+        That is no failure: raise SimulationTerminated at the FMU's last successful time.
+
+        Not for FMUs made by pythonfmu: its C wrapper reports ``fmi2Terminated = true``
+        after every discard (measured with 0.7.0; ``fmi2LastSuccessfulTime`` is then the
+        step's start), while its Python API has no way to ask for termination: a
+        ``do_step`` that returns False means the step failed, and is reported as such.
+        """
+        if status == 2 and not self._made_by_pythonfmu():
+            terminated = ctypes.c_int(0)
+            queried = self._functions["fmi2GetBooleanStatus"](self._component, 3,  # fmi2Terminated
+                                                              ctypes.byref(terminated))
+            if queried == 0 and terminated.value:
+                reached = ctypes.c_double(current_time)
+                queried = self._functions["fmi2GetRealStatus"](self._component, 2,  # fmi2LastSuccessfulTime
+                                                               ctypes.byref(reached))
+                end = current_time + step_size
+                time = reached.value if queried == 0 and current_time <= reached.value <= end else current_time
+                raise SimulationTerminated(
+                    "the FMU ended the simulation (fmi2DoStep returned discard, then "
+                    "fmi2GetBooleanStatus(fmi2Terminated) = true)", instance=self.name, time=time)
+        self._fail("fmi2DoStep", status)
+
     def _call(self, function: str, *args) -> int:
         status = self._functions[function](*args)
         if status > 1:
@@ -292,13 +319,15 @@ class FMUSlave(Slave):
             self.time = current_time  # a later get/set failure reports this step's time
             status = function(component, current_time, step_size, 1)
             if status > 1:
-                self._fail("fmi2DoStep", status)
+                self._step_refused(status, current_time, step_size)
 
         return do_step
 
     def do_step(self, current_time, step_size) -> None:
         self.time = current_time
-        self._call("fmi2DoStep", self._component, current_time, step_size, 1)
+        status = self._functions["fmi2DoStep"](self._component, current_time, step_size, 1)
+        if status > 1:
+            self._step_refused(status, current_time, step_size)
 
     def close(self) -> None:
         if self._closed:
@@ -322,9 +351,11 @@ class FMUSlave(Slave):
                 self._functions["fmi2FreeInstance"](self._component)
             self._fmu.freeLibrary()
 
+    def _made_by_pythonfmu(self) -> bool:
+        return (self.model.generation_tool or "").lower().startswith("pythonfmu")
+
     def _frees_twice_after_fatal(self) -> bool:
-        tool = (self.model.generation_tool or "").lower()
-        return self._failed_status == 4 and tool.startswith("pythonfmu")
+        return self._failed_status == 4 and self._made_by_pythonfmu()
 
 
 # ----------------------------------------------------------------------------------------
