@@ -208,6 +208,21 @@ def test_read_csv_leaves_out_a_row_cut_short(tmp_path):
     data = read_csv(path)
     np.testing.assert_array_equal(data["time"], [0.0, 0.5])
     np.testing.assert_array_equal(data["a"], [1.0, 2.0])
+    path.write_bytes(b"time,a\n0,")  # killed in the first row
+    assert read_csv(path).dtype.names == ("time", "a") and len(read_csv(path)) == 0
+    path.write_bytes(b"time,a\n")  # interrupted before the first sample
+    assert len(read_csv(path)) == 0
+
+
+def test_an_interrupt_before_a_command_defers_it_is_one_line_and_status_1(monkeypatch, capsys):
+    from cosim.commands import run as run_command
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_command, "main", interrupted)
+    assert cli_main(["run", "any.toml"]) == 1
+    assert capsys.readouterr().err == "rnfc-cosim run: interrupted\n"
 
 
 def test_the_recorder_does_not_allocate_what_a_long_run_plans():

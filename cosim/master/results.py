@@ -14,6 +14,7 @@ import datetime
 import errno
 import fcntl
 import hashlib
+import itertools
 import json
 import os
 import platform
@@ -179,14 +180,15 @@ def read_csv(path: Path) -> np.ndarray:
     A partial file whose writer was killed can end in a row cut short: a last line
     without its newline is left out.
     """
-    with open(path, "rb") as stream:
-        payload = stream.read()
-    header, _, body = payload.partition(b"\n")
-    names = header.decode("utf-8").strip().split(",")
-    if body and not body.endswith(b"\n"):
-        body = body[:body.rfind(b"\n") + 1]
-    matrix = (np.loadtxt(body.decode("ascii").splitlines(), delimiter=",", ndmin=2)
-              if body.strip() else np.empty((0, len(names))))
+    with open(path, encoding="utf-8", newline="") as stream:
+        names = stream.readline().strip().split(",")
+        # only a killed writer's last line can lack its newline; a generator keeps the file streamed
+        first = stream.readline()
+        if not first.endswith("\n"):  # no complete row
+            matrix = np.empty((0, len(names)))
+        else:
+            complete = itertools.chain((first,), (line for line in stream if line.endswith("\n")))
+            matrix = np.loadtxt(complete, delimiter=",", ndmin=2)
     out = np.empty(matrix.shape[0], dtype=[(name, np.float64) for name in names])
     for i, name in enumerate(names):
         out[name] = matrix[:, i] if matrix.size else []
