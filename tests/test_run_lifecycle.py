@@ -28,7 +28,9 @@ from cosim.master import results as results_module
 from cosim.master.errors import ConfigError, FMICallError
 from cosim.master.loading import system_from_dict
 from cosim.master.observers import Observer, TimeSeriesRecorder
-from cosim.master.results import LOCK_NAME, OutputLock, read_csv
+from cosim.master import output_folder
+from cosim.master.output_folder import LOCK_NAME, OutputLock
+from cosim.master.results import read_csv
 
 from master_fixtures import build_fmu
 
@@ -250,7 +252,7 @@ def test_a_1e6_s_run_allocates_nothing_ahead(fmus, tmp_path, monkeypatch):
     import tracemalloc
 
     system = loop_system(fmus, stop_time=1e6)  # 1e8 samples planned: 3.2 GB as arrays
-    monkeypatch.setattr(results_module.shutil, "disk_usage", lambda path: _Usage(free=1 << 50))
+    monkeypatch.setattr(output_folder.shutil, "disk_usage", lambda path: _Usage(free=1 << 50))
     tracemalloc.start()
     try:
         result = cosim.run_to_directory(system, tmp_path / "out", observers=[StopAfter(3)])
@@ -396,7 +398,7 @@ def test_a_folder_that_is_not_writable_is_refused_before_anything_runs(fmus, tmp
     out = tmp_path / "out"
     out.mkdir()
     real_access = os.access
-    monkeypatch.setattr(results_module.os, "access",
+    monkeypatch.setattr(output_folder.os, "access",
                         lambda path, mode: False if Path(path) == out else real_access(path, mode))
     status = cli_main(["run", str(write_config(tmp_path, fmus)), "--out", str(out)])
     _assert_refused(capsys, status, f"{out}: the output folder is not writable")
@@ -404,7 +406,7 @@ def test_a_folder_that_is_not_writable_is_refused_before_anything_runs(fmus, tmp
 
 
 def test_a_folder_without_room_for_the_planned_result_is_refused(fmus, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(results_module.shutil, "disk_usage", lambda path: _Usage(free=3_000_000))
+    monkeypatch.setattr(output_folder.shutil, "disk_usage", lambda path: _Usage(free=3_000_000))
     out = tmp_path / "out"
     status = cli_main(["run", str(write_config(tmp_path, fmus)), "--out", str(out), "--stop-time", "1000"])
     # 100,001 rows x 4 columns x 25 bytes = 10.0 MB, plus 1 MB for run.json
@@ -462,7 +464,7 @@ def test_signals_stop_the_run_after_a_step(fmus, tmp_path, signal_number):
     _, err = process.communicate(timeout=60)
     name = signal.Signals(signal_number).name
     assert process.returncode == 1, err
-    assert f"rnfc-cosim run: interrupted: t = " in err and f"interrupted by {name}" in err, err
+    assert "rnfc-cosim run: interrupted: t = " in err and f"interrupted by {name}" in err, err
     assert "Traceback" not in err and "fatal" not in err, err
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "interrupted" and run["interrupted"] is True and run["completed"] is False

@@ -66,7 +66,7 @@ def apply_overrides(system, args):
 
 def main(args: argparse.Namespace) -> int:
     from ..master.api import RUN_SIGNALS
-    from ..master.execution import DeferredInterrupts
+    from ..master.interrupts import DeferredInterrupts
 
     # from here to the last byte of run.json, Ctrl-C, SIGTERM and SIGHUP only ask the run to
     # stop: one during loading is taken before the first instance is made (status "interrupted")

@@ -10,7 +10,9 @@ another project could vendor this folder.  The pieces follow libcosim's split:
 * :mod:`.algorithms` - Jacobi and Gauss-Seidel coupling;
 * :mod:`.observers` - read-only watchers: recorder, progress bar;
 * :mod:`.slaves` - an FMU instance (fmpy) or an in-process pythonfmu slave, one interface;
-* :mod:`.results` - the result arrays, CSV and run.json, written atomically;
+* :mod:`.results` - the result arrays, the streamed result.csv and run.json;
+* :mod:`.output_folder` - the output folder's checks and its lock;
+* :mod:`.interrupts` - Ctrl-C, SIGTERM and SIGHUP taken at safe points;
 * :mod:`.ssp` - SSP 1.0 export;
 * :mod:`.api` - :func:`simulate` and :func:`run_to_directory`;
 * :mod:`.errors` - the error hierarchy.

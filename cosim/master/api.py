@@ -19,10 +19,11 @@ from typing import Sequence
 
 from .description import SystemDescription
 from .errors import ConfigError, SimulationError, SimulationTerminated
-from .execution import DeferredInterrupts, Execution, planned_sample_count
+from .execution import Execution, planned_sample_count
+from .interrupts import DeferredInterrupts
 from .observers import Observer, ProgressBar, TimeSeriesRecorder
-from .results import (MANIFEST_FORMAT, OutputLock, ResultStream, SimulationResult,
-                      check_output_folder, manifest, write_manifest)
+from .output_folder import OutputLock, check_output_folder
+from .results import MANIFEST_FORMAT, ResultStream, SimulationResult, manifest, write_manifest
 
 __all__ = ["simulate", "run_to_directory", "RUN_SIGNALS"]
 

@@ -24,9 +24,7 @@ from __future__ import annotations
 import atexit
 import logging
 import shutil
-import signal
 import tempfile
-import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -34,11 +32,12 @@ import numpy as np
 
 from .algorithms import Algorithm, make_algorithm
 from .errors import SimulationError, SimulationTerminated
+from .interrupts import DeferredInterrupts
 from .observers import Observer
 from .slaves import FMUSlave, InProcessSlave, Slave, value_dtype
 from .description import SystemDescription
 
-__all__ = ["Execution", "InstanceRuntime", "DeferredInterrupts", "planned_sample_count"]
+__all__ = ["Execution", "InstanceRuntime", "planned_sample_count"]
 
 _log = logging.getLogger(__name__)
 
@@ -430,98 +429,6 @@ class Execution:
                     slave.close()
                 except Exception as exc:  # freeing must go on for the other instances
                     _log.warning("instance '%s': freeing failed: %s", name, exc)
-
-
-class _Pending:
-    """The signal that asked the run to stop (None: none yet), shared by nested guards."""
-
-    __slots__ = ("signal",)
-
-    def __init__(self):
-        self.signal: int | None = None
-
-
-class DeferredInterrupts:
-    """While active, the listed signals ask the run to stop instead of stopping it at once.
-
-    FMUs made with pythonfmu run in this interpreter: a KeyboardInterrupt raised while one
-    of them executes (instantiation imports its modules, a step runs its code) surfaces
-    inside the FMU and comes back as fmi2Fatal, so the run would be reported as an FMU
-    failure and that FMU could be neither terminated nor safely freed.  A signal received
-    while a guard is active only records itself; :meth:`check`, called by the master
-    between phases and between base steps, raises KeyboardInterrupt from the master's own
-    code.  Further signals are noted and ignored, so that nothing interrupts the writing
-    of results (Ctrl-\\, SIGQUIT, still ends the process at once).
-
-    Guards nest: an inner guard shares the outer one's request, so that a signal deferred
-    by :func:`~cosim.master.api.run_to_directory` (SIGINT, SIGTERM, SIGHUP) stops the
-    execution's loop.  Only a signal whose handler is the default (Python's
-    ``default_int_handler`` for SIGINT, ``SIG_DFL`` otherwise) is taken over, and only in
-    the main thread: a handler the caller installed (a notebook's, say) is left alone.
-
-    Parameters
-    ----------
-    signals : sequence of signal numbers
-        The signals to defer; SIGINT by default.
-    """
-
-    _threads = threading.local()  # per thread: the stack of active guards
-
-    def __init__(self, signals: Sequence[int] = (signal.SIGINT,)):
-        self.signals = tuple(signals)
-        self.pending = _Pending()
-        self._previous: dict[int, object] = {}
-
-    def __enter__(self) -> "DeferredInterrupts":
-        stack = self._active()
-        if stack:
-            self.pending = stack[-1].pending
-        stack.append(self)
-        if threading.current_thread() is threading.main_thread():
-            for number in self.signals:
-                current = signal.getsignal(number)
-                default = signal.default_int_handler if number == signal.SIGINT else signal.SIG_DFL
-                if current is default:
-                    self._previous[number] = signal.signal(number, self._handle)
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        name = signal.Signals(signum).name
-        if self.pending.signal is None:
-            self.pending.signal = signum
-            _log.warning("%s: stopping after this step; the results so far are kept", name)
-        else:
-            _log.warning("%s: already stopping (the results are being written); "
-                         "Ctrl-\\ (SIGQUIT) ends the process at once", name)
-
-    @property
-    def requested(self) -> bool:
-        """Whether a deferred signal asked the run to stop."""
-        return self.pending.signal is not None
-
-    @property
-    def signal_name(self) -> str | None:
-        """The name of the signal that asked the run to stop (``SIGINT``, ...), or None."""
-        return None if self.pending.signal is None else signal.Signals(self.pending.signal).name
-
-    def check(self) -> None:
-        """Raise KeyboardInterrupt if a deferred signal asked the run to stop."""
-        if self.pending.signal is not None:
-            raise KeyboardInterrupt(self.signal_name)
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        for number, previous in self._previous.items():
-            signal.signal(number, previous)
-        self._previous.clear()
-        stack = self._active()
-        if stack and stack[-1] is self:
-            stack.pop()
-
-    @classmethod
-    def _active(cls) -> list:
-        if not hasattr(cls._threads, "stack"):
-            cls._threads.stack = []
-        return cls._threads.stack
 
 
 def planned_sample_count(system: SystemDescription) -> int:

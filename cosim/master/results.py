@@ -6,23 +6,19 @@ while the run goes on (:class:`ResultStream`): it is written as
 ``result.csv.partial``, flushed at least once a second, and renamed to
 ``result.csv`` when the run ends, so a file called ``result.csv`` is always
 whole, and a killed run leaves its samples up to the last flush readable.
-An advisory lock (:class:`OutputLock`) keeps a second run out of the folder.
+The output folder's checks and lock are in :mod:`.output_folder`.
 """
 from __future__ import annotations
 
 import datetime
-import errno
-import fcntl
 import hashlib
 import itertools
 import json
 import os
 import platform
-import shutil
 import sys
 import tempfile
 import threading
-import time as _time
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -30,21 +26,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .errors import ConfigError, SimulationError, SimulationTerminated
+from .errors import SimulationError, SimulationTerminated
 from .observers import Observer
 
 __all__ = ["SimulationResult", "write_csv", "read_csv", "write_manifest", "manifest",
-           "atomic_write_bytes", "format_rows", "ResultStream", "OutputLock",
-           "check_output_folder", "estimated_result_bytes", "MANIFEST_FORMAT", "LOCK_NAME"]
+           "atomic_write_bytes", "format_rows", "ResultStream", "MANIFEST_FORMAT"]
 
 #: version of the run.json layout (2: streamed result with its sha256, pid, stopped_early)
 MANIFEST_FORMAT = 2
-#: the advisory lock file in an output folder
-LOCK_NAME = ".cosim.lock"
-#: the widest a value can print with ``%.17g`` (``-2.2250738585072014e-308``) plus its comma
-MAX_VALUE_BYTES = 25
-#: room kept for run.json and the lock file on top of the estimated result
-MANIFEST_RESERVE_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -193,121 +182,6 @@ def read_csv(path: Path) -> np.ndarray:
     for i, name in enumerate(names):
         out[name] = matrix[:, i] if matrix.size else []
     return out
-
-
-def estimated_result_bytes(*, rows: int, columns: int) -> int:
-    """An upper bound (bytes) of a result.csv of `rows` samples of `columns` values besides time."""
-    return rows * (columns + 1) * MAX_VALUE_BYTES
-
-
-def check_output_folder(out: Path, *, rows: int, columns: int) -> None:
-    """Check that `out` is (or can be made) a writable folder with room for the planned result.
-
-    Raises
-    ------
-    ConfigError
-        Naming the folder and the rule: not a folder, not writable, or too little free
-        space for `rows` x `columns` (at most :data:`MAX_VALUE_BYTES` bytes a value).
-    """
-    out = Path(out)
-    where = str(out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError("is not a folder; the output folder must be a directory (created if missing)",
-                          source=where)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create the output folder ({exc.strerror or exc}); "
-                          "the output folder must be a writable directory", source=where) from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise ConfigError("the output folder is not writable; it must be a writable directory",
-                          source=where)
-    needed = estimated_result_bytes(rows=rows, columns=columns) + MANIFEST_RESERVE_BYTES
-    free = shutil.disk_usage(out).free
-    if free < needed:
-        raise ConfigError(
-            f"the planned result needs up to {needed / 1e6:.1f} MB ({rows} rows x {columns + 1} "
-            f"columns, at most {MAX_VALUE_BYTES} bytes a value, and 1 MB for run.json) but "
-            f"{free / 1e6:.1f} MB are free; the output folder must have room for the planned "
-            "result (record fewer variables, or a longer output_interval)", source=where)
-
-
-class OutputLock:
-    """An advisory lock (``fcntl.flock``) on an output folder: one run writes there at a time.
-
-    The lock is held on the file :data:`LOCK_NAME` in the folder, which holds the owner's
-    pid and command.  The kernel drops the lock when the process ends, however it ends
-    (SIGKILL included), so a stale file never blocks a later run.  The file itself stays.
-
-    Parameters
-    ----------
-    out : Path
-        The output folder (it must exist).
-    command : sequence of str, optional
-        Written into the lock file, for the message another run shows.
-    """
-
-    def __init__(self, out: Path, *, command: Sequence[str] | None = None):
-        self.path = Path(out) / LOCK_NAME
-        self.command = list(command) if command is not None else None
-        self._fd: int | None = None
-
-    def acquire(self) -> "OutputLock":
-        """Take the lock, or raise ConfigError naming the process that holds it."""
-        try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-        except OSError as exc:
-            raise ConfigError(f"cannot create the lock file {LOCK_NAME} ({exc.strerror or exc}); "
-                              "the output folder must be a writable directory",
-                              source=str(self.path.parent)) from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            owner = _read_lock_owner(fd)
-            os.close(fd)
-            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise ConfigError(f"cannot lock {LOCK_NAME} ({exc.strerror or exc})",
-                                  source=str(self.path.parent)) from None
-            raise ConfigError(
-                f"another run is writing to this output folder ({owner}); one run per output "
-                f"folder at a time (advisory lock on {LOCK_NAME}): wait for it, or choose another --out",
-                source=str(self.path.parent)) from None
-        owner = {"pid": os.getpid(), "command": self.command,
-                 "started_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(owner) + "\n").encode("utf-8"), 0)
-        self._fd = fd
-        return self
-
-    def release(self) -> None:
-        """Empty the lock file and drop the lock (idempotent)."""
-        if self._fd is None:
-            return
-        fd, self._fd = self._fd, None
-        try:
-            os.ftruncate(fd, 0)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)  # closing drops the flock
-
-    def __enter__(self) -> "OutputLock":
-        return self.acquire()
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        self.release()
-
-
-def _read_lock_owner(fd: int) -> str:
-    try:
-        text = os.pread(fd, 4096, 0).decode("utf-8", "replace")
-        owner = json.loads(text)
-        pid = owner["pid"]
-        command = " ".join(owner.get("command") or ())
-        since = owner.get("started_at")
-        return f"pid {pid}" + (f", since {since}" if since else "") + (f": {command}" if command else "")
-    except (OSError, ValueError, KeyError, TypeError):
-        return "a process that left no pid in the lock file"
 
 
 class ResultStream(Observer):
