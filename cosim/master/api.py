@@ -180,16 +180,16 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
         check_output_folder(out, rows=planned_sample_count(system), columns=len(columns))
         with OutputLock(out, command=command):
             stream = ResultStream(out / "result.csv", columns=columns)
-            write_manifest(out / "run.json", {
-                "format": MANIFEST_FORMAT, "status": "running", "completed": False, "partial": True,
-                "pid": os.getpid(),
-                "command": None if command is None else list(command),
-                "files": {"result": {"path": stream.partial_path.name}}})
-            (out / "result.csv").unlink(missing_ok=True)
             try:
                 stream.open()
+                write_manifest(out / "run.json", {
+                    "format": MANIFEST_FORMAT, "status": "running", "completed": False, "partial": True,
+                    "pid": os.getpid(), "command": None if command is None else list(command),
+                    "files": {"result": {"path": stream.partial_path.name}}})
+                (out / "result.csv").unlink(missing_ok=True)
             except OSError as exc:
-                raise ConfigError(f"cannot create {stream.partial_path.name} ({exc.strerror or exc}); "
+                stream.discard()
+                raise ConfigError(f"cannot write into the output folder ({exc.strerror or exc}); "
                                   "the output folder must be a writable directory", source=str(out)) from None
             try:
                 outcome = _execute(system, observers=[stream, *observers], progress=progress,

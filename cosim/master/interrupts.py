@@ -13,7 +13,7 @@ from typing import Sequence
 
 __all__ = ["DeferredInterrupts"]
 
-_log = logging.getLogger("cosim.master.execution")
+_log = logging.getLogger(__name__)
 
 
 class _Pending:

@@ -314,12 +314,23 @@ class ResultStream(Observer):
             self._write_error = exc
         finally:
             os.close(fd)
+        self.final_path = self.partial_path
         if self._write_error is not None:
-            self.final_path = self.partial_path
             raise self._write_error
-        os.replace(self.partial_path, self.path)
+        os.replace(self.partial_path, self.path)  # on failure the file keeps its partial name
         self.final_path = self.path
         return self.path
+
+    def discard(self) -> None:
+        """Stop the flusher, close and delete the partial file (the run never started)."""
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        self.partial_path.unlink(missing_ok=True)
 
 
 def _version(package: str) -> str | None:
