@@ -31,8 +31,23 @@ def _with_multiples(system, *, controller: int, plant: int = 1):
     return dataclasses.replace(system, instances=instances)
 
 
-def _compare(result, trace):
-    reference = trace.columns()
+def _held(reference, *, instance: str, multiple: int):
+    """`reference` as the master records an instance that steps every `multiple` base steps.
+
+    Between its communication points the master shows the values the instance reported at
+    the last one (docs/running.md, multi-rate recording); the sampled simulation records every
+    instance after each base step, which for a slow one is its value at the end of the macro
+    step still running.  At the communication points (and at the end) the two agree.
+    """
+    rows = np.arange(len(reference["time"]))
+    held = multiple * (rows // multiple)
+    held[-1] = rows[-1]
+    return {name: values[held] if name.startswith(f"{instance}.") else values
+            for name, values in reference.items()}
+
+
+def _compare(result, trace, *, controller_multiple: int = 1):
+    reference = _held(trace.columns(), instance="controller", multiple=controller_multiple)
     assert result.completed, result.error
     np.testing.assert_allclose(result["time"], reference["time"], rtol=0, atol=1e-12)
     worst = {}
@@ -65,7 +80,7 @@ def test_cosimulation_matches_monolithic_reference(built_fmus, algorithm, rho, c
         SamplingScheme(step_size=h, stop_time=stop_time, coupling=algorithm,
                        controller_multiple=controller_multiple))
     assert trace.completed, trace.message
-    worst = _compare(result, trace)
+    worst = _compare(result, trace, controller_multiple=controller_multiple)
     # the comparison is not vacuous: the loop moved, and the schemes differ from each other
     assert np.ptp(result["plant.q1"]) > 0.05
     assert max(worst.values()) <= TOLERANCE
