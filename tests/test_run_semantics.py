@@ -125,3 +125,17 @@ def test_held_values_do_not_depend_on_the_output_interval(loop_fmus):
     for column in ("lag.x", "gain.y", "gain.steps"):
         np.testing.assert_array_equal(every_third[column], every_step[column][::3])
     np.testing.assert_array_equal(every_third["gain.steps"], (3 * np.arange(17)) // 4)
+
+
+def test_a_refused_step_of_our_fmus_stays_a_failure(built_fmus):
+    """pythonfmu's C wrapper reports fmi2Terminated = true after every discard; our plant's
+    refused step (the pendulum diverged) must still fail the run, not end it early."""
+    from cosim.master.errors import FMICallError
+    from master_fixtures import paper_system
+
+    # h = 2 ms exceeds the stability limit of rho = 0.04 (about 1 ms): the plant refuses a step
+    result = cosim.simulate(paper_system(built_fmus).replace(step_size=0.002, output_interval=0.002,
+                                                             stop_time=1.0))
+    assert not result.completed and result.stopped_early is None
+    assert isinstance(result.error, FMICallError) and result.error.status == "discard"
+    assert result.error.instance == "plant" and "diverged" in str(result.error)

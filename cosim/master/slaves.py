@@ -24,6 +24,7 @@ from __future__ import annotations
 import ctypes
 import itertools
 import logging
+import os
 import weakref
 from collections import deque
 from typing import Any, Callable, Sequence
@@ -352,10 +353,19 @@ class FMUSlave(Slave):
             self._fmu.freeLibrary()
 
     def _made_by_pythonfmu(self) -> bool:
-        return (self.model.generation_tool or "").lower().startswith("pythonfmu")
+        """Whether pythonfmu's C wrapper runs this FMU (its tool name, or its slave-module file).
+
+        Our FMUs say ``rnfc-cosim ... (PythonFMU 0.7.0)``; every pythonfmu FMU has
+        ``resources/slavemodule.txt``.
+        """
+        if "pythonfmu" in (self.model.generation_tool or "").lower():
+            return True
+        return os.path.isfile(os.path.join(self._fmu.unzipDirectory, "resources", "slavemodule.txt"))
 
     def _frees_twice_after_fatal(self) -> bool:
-        return self._failed_status == 4 and self._made_by_pythonfmu()
+        # only plain pythonfmu FMUs: ours (tool "rnfc-cosim ... (PythonFMU ...)") compensate
+        tool = (self.model.generation_tool or "").lower()
+        return self._failed_status == 4 and tool.startswith("pythonfmu")
 
 
 # ----------------------------------------------------------------------------------------
