@@ -266,7 +266,7 @@ def test_a_1e6_s_run_allocates_nothing_ahead(fmus, tmp_path, monkeypatch):
 
 _PEAK_RSS = """
 import resource, subprocess, sys
-child = subprocess.run([sys.executable, "-m", "cosim.cli", *sys.argv[1:]])
+child = subprocess.run([sys.executable, "-m", "cosim.cli", *sys.argv[1:]], stdout=subprocess.DEVNULL)
 print(child.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
 """
 
@@ -384,14 +384,23 @@ def _assert_refused(capsys, status, *fragments):
 def test_an_output_path_that_is_a_file_is_refused(fmus, tmp_path, capsys):
     config = write_config(tmp_path, fmus)
     (tmp_path / "taken").write_text("x")
+    # the command line checks --out first (cosim/commands/_options.py)
     status = cli_main(["run", str(config), "--out", str(tmp_path / "taken")])
-    _assert_refused(capsys, status, f"{tmp_path / 'taken'}: is not a folder; the output folder must be a directory")
+    _assert_refused(capsys, status, f"--out {tmp_path / 'taken'}: is a file, not a folder")
     status = cli_main(["run", str(config), "--out", "/dev/null"])
-    _assert_refused(capsys, status, "/dev/null: is not a folder")
-    status = cli_main(["run", str(config), "--out", str(tmp_path / "taken" / "below")])
-    _assert_refused(capsys, status, "cannot create the output folder", "must be a writable directory")
+    _assert_refused(capsys, status, "--out /dev/null: is a file, not a folder")
     status = cli_main(["run", str(config), "--out", "/proc/cosim-test-out"])
-    _assert_refused(capsys, status, "/proc/cosim-test-out: cannot create the output folder")
+    _assert_refused(capsys, status, "--out /proc/cosim-test-out: cannot write there")
+    # and run_to_directory checks the folder itself, for callers of the API
+    system = loop_system(fmus)
+    with pytest.raises(ConfigError, match="taken: is not a folder; the output folder must be a directory"):
+        cosim.run_to_directory(system, tmp_path / "taken")
+    with pytest.raises(ConfigError, match="^/dev/null: is not a folder"):
+        cosim.run_to_directory(system, "/dev/null")
+    with pytest.raises(ConfigError, match="below: cannot create the output folder .*must be a writable directory"):
+        cosim.run_to_directory(system, tmp_path / "taken" / "below")
+    with pytest.raises(ConfigError, match="^/proc/cosim-test-out: cannot create the output folder"):
+        cosim.run_to_directory(system, "/proc/cosim-test-out")
 
 
 def test_a_folder_that_is_not_writable_is_refused_before_anything_runs(fmus, tmp_path, capsys, monkeypatch):
