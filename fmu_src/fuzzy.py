@@ -152,12 +152,14 @@ class FuzzyBasis:
 
     Notes
     -----
-    :meth:`evaluate` computes all memberships in one vectorised pass over a
-    padded (n, max count) array, divides the first input's memberships by the
-    denominator of (10) (the product of the per-input sums), and forms the
-    Kronecker product with outer products into preallocated buffers.  If that total underflows (narrow sets, far-away x), it
-    recomputes with each input's memberships rescaled by their largest
-    exponent, which (10) is invariant to.
+    :meth:`matching_degrees` computes all memberships with one exp over a padded
+    (n, max count) array, the denominator of (10) as the product of the per-input
+    sums (one matrix-vector product), and the Kronecker product of the memberships
+    with broadcast outer products into preallocated buffers (two calls for the
+    paper's four inputs).  :meth:`evaluate` divides by the denominator.  If the
+    denominator underflows (narrow sets, far-away x), the basis is recomputed with
+    each input's memberships rescaled by their largest exponent, which (10) is
+    invariant to.
     """
 
     def __init__(self, grid: GaussianGrid):
@@ -180,17 +182,42 @@ class FuzzyBasis:
         self._x_column = np.zeros((self.n_inputs, 1))
         self._deviation = np.empty((self.n_inputs, widest))
         self._mu = np.empty((self.n_inputs, widest))
-        factors = [self._mu[i, :c] for i, c in enumerate(self.counts)]
-        # Precomputed operands of the Kronecker stages: (column view, row view, 2-D target view).
-        stage_buffers = [np.empty(int(size)) for size in np.cumprod(self.counts)[1:-1]]
-        self._first_factor = factors[0]
-        self._stage_buffers = stage_buffers
-        self._stage_plan = []
+        self._ones = np.ones(widest)
+        self._set_sums = np.empty(self.n_inputs)
+        self._stages = self._kronecker_plan()
+
+    def _kronecker_plan(self) -> list:
+        """Operands of the Kronecker stages: (left view, right view, own target or None, shape).
+
+        A target of None is the caller's output buffer, reshaped to ``shape``.  With the
+        same count on every input and an even number of inputs, the first stage forms
+        all the pairwise products (input 2k with input 2k + 1) in one broadcast call, so
+        the paper's 4 inputs need 2 calls instead of 3.
+        """
+        counts = self.counts
+        mu = self._mu
+        if self.n_inputs == 1:
+            return []
+        stages = []
+        if self.n_inputs % 2 == 0 and len(set(counts)) == 1:
+            count, pairs = counts[0], self.n_inputs // 2
+            shape = (pairs, count, count)
+            target = None if pairs == 1 else np.empty(shape)
+            stages.append((mu[0::2, :, None], mu[1::2, None, :], target, shape))
+            if pairs == 1:
+                return stages
+            factors = [target[k].reshape(-1) for k in range(pairs)]
+        else:
+            factors = [mu[i, :c] for i, c in enumerate(counts)]
         current = factors[0]
-        for factor, target in zip(factors[1:], stage_buffers + [None]):
-            target_2d = None if target is None else target.reshape(current.size, factor.size)
-            self._stage_plan.append((current[:, None], factor[None, :], target_2d))
-            current = target
+        for k, factor in enumerate(factors[1:]):
+            last = k == len(factors) - 2
+            shape = (current.size, factor.size)
+            target = None if last else np.empty(shape)
+            stages.append((current[:, None], factor[None, :], target, shape))
+            if not last:
+                current = target.reshape(-1)
+        return stages
 
     def memberships(self, x) -> list[np.ndarray]:
         """Unnormalised memberships of each input's sets.
@@ -224,30 +251,54 @@ class FuzzyBasis:
         ndarray, shape (N,)
             xi, non-negative, summing to 1; rule order row-major (first input most significant).
         """
-        if len(x) != self.n_inputs:
-            raise ValueError(f"x: expected {self.n_inputs} inputs, got {len(x)}")
         if out is None:
             out = np.empty(self.n_rules)
+        total = self.matching_degrees(x, out)
+        np.multiply(out, 1.0 / total, out=out)
+        return out
+
+    def matching_degrees(self, x, out: np.ndarray) -> float:
+        """The numerator of (10) for every rule, and its denominator: ``xi(x) = out / total``.
+
+        The per-step form of :meth:`evaluate`: the division by the denominator is left
+        to the caller, who can fold it into a scalar it multiplies by anyway.
+
+        Parameters
+        ----------
+        x : sequence of float or ndarray, shape (n,)
+            Input (the controller's state x).
+        out : ndarray, shape (N,)
+            Buffer (float64, C-contiguous) that receives the matching degrees, each in
+            [0, 1]: the product of the rule's memberships, each <= 1.
+
+        Returns
+        -------
+        total : float
+            The denominator of (10), the sum of ``out`` (the product of the per-input
+            membership sums), > 0.  When that sum underflows, ``out`` holds xi itself
+            (recomputed with per-input rescaling) and ``total`` is 1.0.
+        """
+        if len(x) != self.n_inputs:
+            raise ValueError(f"x: expected {self.n_inputs} inputs, got {len(x)}")
+        mu = self._mu
         self._x_column[:, 0] = x
         deviation = self._deviation
+        # exp(-0.5 ((x_i - c_ik) / sigma_ik)^2) for all sets of all inputs: one exp
         np.subtract(self._x_column, self._padded_centres, out=deviation)
-        np.multiply(deviation, self._exponent_scale, out=self._mu)
-        np.multiply(self._mu, deviation, out=self._mu)
-        np.exp(self._mu, out=self._mu)
-        # The denominator of (10) is the product of the per-input sums; dividing
-        # the first factor by it normalises the whole Kronecker product.
-        total = math.prod(np.add.reduce(self._mu, axis=1).tolist())
+        np.multiply(deviation, self._exponent_scale, out=mu)
+        np.multiply(mu, deviation, out=mu)
+        np.exp(mu, out=mu)
+        # The denominator of (10) is the product of the per-input sums.
+        total = math.prod(np.dot(mu, self._ones, out=self._set_sums).tolist())
         if not total > _UNDERFLOW_GUARD:
-            return self._evaluate_rescaled(x, out)
-        np.multiply(self._first_factor, 1.0 / total, out=self._first_factor)
+            self._evaluate_rescaled(x, out)
+            return 1.0
         if self.n_inputs == 1:
-            out[:] = self._first_factor
-            return out
-        last_column, last_row, _ = self._stage_plan[-1]
-        for column, row, target_2d in self._stage_plan[:-1]:
-            np.multiply(column, row, out=target_2d)
-        np.multiply(last_column, last_row, out=out.reshape(last_column.size, last_row.size))
-        return out
+            out[:] = mu[0]
+            return total
+        for left, right, target, shape in self._stages:
+            np.multiply(left, right, out=out.reshape(shape) if target is None else target)
+        return total
 
     def _kronecker(self, factors, out):
         if len(factors) == 1:
