@@ -83,6 +83,7 @@ class ReferenceTrajectory:
     _frequency: np.ndarray = field(init=False, repr=False, compare=False)
     _phase: np.ndarray = field(init=False, repr=False, compare=False)
     _offset: np.ndarray = field(init=False, repr=False, compare=False)
+    _terms: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         try:
@@ -104,6 +105,14 @@ class ReferenceTrajectory:
             values = np.array([getattr(c, name) for c in components], dtype=float)
             values.setflags(write=False)
             object.__setattr__(self, "_" + name, values)
+        # per component, the coefficients of evaluate_flat as Python floats, in the
+        # order of evaluate's numpy expressions (so both round alike)
+        terms = []
+        for c in components:
+            frequency, phase = float(c.frequency), float(c.phase)
+            scaled = float(c.amplitude) * frequency
+            terms.append((frequency, phase, float(c.offset), float(c.amplitude), scaled, -scaled * frequency))
+        object.__setattr__(self, "_terms", tuple(terms))
 
     @classmethod
     def paper(cls) -> "ReferenceTrajectory":
@@ -156,3 +165,35 @@ class ReferenceTrajectory:
             scaled * np.cos(angle),
             -scaled * self._frequency * sine,
         )
+
+    def evaluate_flat(self, t: float) -> tuple[float, ...]:
+        """`evaluate` as one flat tuple of Python floats, for the per-step path.
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+
+        Returns
+        -------
+        tuple of float, length 3 m
+            ``(yd_1 .. yd_m, dyd_1 .. dyd_m, ddyd_1 .. ddyd_m)`` [rad], [rad/s], [rad/s^2]:
+            the values of `evaluate`, computed with `math` instead of numpy.
+        """
+        sin, cos = math.sin, math.cos
+        if len(self._terms) == 2:  # the pendulum's two targets: no loop
+            (f1, p1, o1, a1, k1, c1), (f2, p2, o2, a2, k2, c2) = self._terms
+            angle1 = f1 * t + p1
+            angle2 = f2 * t + p2
+            sine1 = sin(angle1)
+            sine2 = sin(angle2)
+            return (o1 + a1 * sine1, o2 + a2 * sine2, k1 * cos(angle1), k2 * cos(angle2),
+                    c1 * sine1, c2 * sine2)
+        values, slopes, curvatures = [], [], []
+        for frequency, phase, offset, amplitude, scaled, curvature in self._terms:
+            angle = frequency * t + phase
+            sine = sin(angle)
+            values.append(offset + amplitude * sine)
+            slopes.append(scaled * cos(angle))
+            curvatures.append(curvature * sine)
+        return (*values, *slopes, *curvatures)
