@@ -108,6 +108,10 @@ class PendulumModel:
     scalar_rhs : callable
         Fast path ``scalar_rhs(t, q1, dq1, q2, dq2, u1, u2) -> (dq1, ddq1, dq2, ddq2)``
         on Python floats (SI units: s, rad, rad/s, N). Same model as `rhs`.
+    scalar_rk4 : callable
+        ``scalar_rk4(t, dt, n_sub, q1, dq1, q2, dq2, u1, u2) -> (q1, dq1, q2, dq2)``:
+        ``n_sub`` classical RK4 substeps of length ``dt`` from t with the input held,
+        the right-hand side of `scalar_rhs` inlined (what `PendulumStepper` runs).
 
     Notes
     -----
@@ -129,7 +133,7 @@ class PendulumModel:
         self._disturbance_gain = (
             params.disturbance_scale if params.disturbance else 0.0
         )
-        self.scalar_rhs = _make_scalar_rhs(
+        self.scalar_rhs, self.scalar_rk4 = _make_scalar_rhs(
             a=self._a,
             b=self._b,
             gravity_gain=self._gravity_gain,
@@ -401,6 +405,21 @@ class PendulumModel:
         c1, _, c2, _ = _trig(q)
         return float(0.5 * qd @ self.inertia(q) @ qd + self._gravity_gain * c1 * c2)
 
+    def scalar_energy(self, q1: float, dq1: float, q2: float, dq2: float) -> float:
+        """`energy` on Python floats, for the per-sample paths (same H as `scalar_rhs`) [J]."""
+        c1 = math.cos(q1)
+        s1 = math.sin(q1)
+        c2 = math.cos(q2)
+        s2 = math.sin(q2)
+        a, b = self._a, self._b
+        s1s1_s2s2 = s1 * s1 * s2 * s2
+        c1c1_c2c2 = c1 * c1 * c2 * c2
+        h11 = b * (1.0 / 3.0 + c2 * c2 + s1s1_s2s2) - a * (c1c1_c2c2 + s1s1_s2s2)
+        h12 = (2.0 * a - b) * (c1 * s1) * (c2 * s2)
+        h22 = b * (1.0 / 3.0 + s2 * s2 + c1c1_c2c2) - a * (s1s1_s2s2 + c1c1_c2c2)
+        kinetic = 0.5 * (dq1 * (h11 * dq1 + h12 * dq2) + dq2 * (h12 * dq1 + h22 * dq2))
+        return kinetic + self._gravity_gain * c1 * c2
+
 
 def _trig(q) -> tuple[float, float, float, float]:
     """Return (cos q1, sin q1, cos q2, sin q2) as Python floats."""
@@ -424,11 +443,13 @@ def _make_scalar_rhs(
     input_gain: float,
     disturbance_gain: float,
 ):
-    """Build the scalar fast path of `PendulumModel.rhs`.
+    """Build the scalar fast paths of `PendulumModel.rhs`: ``(scalar_rhs, scalar_rk4)``.
 
-    The constants live in the closure, so the returned function does no attribute
-    look-ups. It evaluates H, C, Z, N and d exactly as the public methods do and solves
-    the 2x2 system by its explicit inverse.
+    The constants live in the closure, so the returned functions do no attribute
+    look-ups. They evaluate H, C, Z, N and d exactly as the public methods do and solve
+    the 2x2 system by its explicit inverse. ``scalar_rk4`` runs whole RK4 substeps with
+    the accelerations inlined: the position derivatives are the velocities themselves,
+    and sin(t) of the disturbance is taken once per stage time.
     """
     third = 1.0 / 3.0
     inertia_offdiag_gain = 2.0 * a - b
@@ -436,7 +457,8 @@ def _make_scalar_rhs(
     cos = math.cos
     sin = math.sin
 
-    def scalar_rhs(t, q1, dq1, q2, dq2, u1, u2):
+    def accelerations(sin_t, q1, dq1, q2, dq2, u1, u2):
+        """(ddq1, ddq2) = H^-1 (N u + d - C - Z); sin_t = sin(t) is used only with the disturbance."""
         c1 = cos(q1)
         s1 = sin(q1)
         c2 = cos(q2)
@@ -472,18 +494,41 @@ def _make_scalar_rhs(
         if with_disturbance:
             sin_dq1 = sin(dq1)
             sin_dq2 = sin(dq2)
-            sin_t = sin(t)
             force1 += disturbance_gain * (sin_dq1 + 1.25 * sin_dq2 + 0.25 * sin_t)
             force2 += disturbance_gain * (2.5 * sin_dq1 + 2.0 * sin_dq2 + 0.2 * sin_t)
         inv_det = 1.0 / (h11 * h22 - h12 * h12)
-        return (
-            dq1,
-            (h22 * force1 - h12 * force2) * inv_det,
-            dq2,
-            (h11 * force2 - h12 * force1) * inv_det,
-        )
+        return (h22 * force1 - h12 * force2) * inv_det, (h11 * force2 - h12 * force1) * inv_det
 
-    return scalar_rhs
+    def scalar_rhs(t, q1, dq1, q2, dq2, u1, u2):
+        ddq1, ddq2 = accelerations(sin(t) if with_disturbance else 0.0, q1, dq1, q2, dq2, u1, u2)
+        return dq1, ddq1, dq2, ddq2
+
+    def scalar_rk4(t, dt, n_sub, y0, y1, y2, y3, u1, u2):
+        half = 0.5 * dt
+        sixth = dt / 6.0
+        sin_start = sin_mid = sin_end = 0.0
+        for j in range(n_sub):
+            ts = t + j * dt
+            tm = ts + half
+            if with_disturbance:
+                sin_start = sin(ts)
+                sin_mid = sin(tm)
+                sin_end = sin(ts + dt)
+            # stage k = (velocity 1, acceleration 1, velocity 2, acceleration 2)
+            a1, b1 = accelerations(sin_start, y0, y1, y2, y3, u1, u2)
+            v1, v3 = y1 + half * a1, y3 + half * b1
+            a2, b2 = accelerations(sin_mid, y0 + half * y1, v1, y2 + half * y3, v3, u1, u2)
+            w1, w3 = y1 + half * a2, y3 + half * b2
+            a3, b3 = accelerations(sin_mid, y0 + half * v1, w1, y2 + half * v3, w3, u1, u2)
+            z1, z3 = y1 + dt * a3, y3 + dt * b3
+            a4, b4 = accelerations(sin_end, y0 + dt * w1, z1, y2 + dt * w3, z3, u1, u2)
+            y0 += sixth * (y1 + 2.0 * (v1 + w1) + z1)
+            y1 += sixth * (a1 + 2.0 * (a2 + a3) + a4)
+            y2 += sixth * (y3 + 2.0 * (v3 + w3) + z3)
+            y3 += sixth * (b1 + 2.0 * (b2 + b3) + b4)
+        return y0, y1, y2, y3
+
+    return scalar_rhs, scalar_rk4
 
 
 @dataclass(frozen=True)
@@ -591,6 +636,11 @@ class PendulumStepper:
         self.n_steps = 0
         self.n_rhs = 0
         self.n_calls = 0
+        self._rk4 = settings.method == "rk4"
+        # the last step length checked, and its RK4 substeps: a co-simulation repeats one h
+        self._checked_h: float | None = None
+        self._n_sub = 1
+        self._dt = 0.0
 
     @property
     def x(self) -> np.ndarray:
@@ -626,65 +676,87 @@ class PendulumStepper:
             If the step produced a non-finite state or the adaptive solver failed. The
             state and time stay those before the call, and `status` becomes "failed".
         """
+        self._check_running()
+        h = self._check_step_length(float(h))
+        t_start = self.t if t is None else float(t)
+        _check_finite("t", t_start)
+        u1, u2 = _check_input(u)
+        self._advance(t_start, h, u1, u2)
+        return self.x
+
+    def advance(self, u1: float, u2: float, h: float, t: float | None = None) -> tuple[float, float, float, float]:
+        """`step` for the per-step paths: the inputs as floats, the new state as a tuple of floats.
+
+        Same checks, effect and errors as ``step((u1, u2), h, t=t)``; builds no array.
+
+        Returns
+        -------
+        tuple of 4 float
+            The state [q1, dq1, q2, dq2] at t + h.
+        """
+        if self.status != "running":
+            self._check_running()
+        h = float(h)
+        if h != self._checked_h:  # NaN is never equal: checked every time
+            self._check_step_length(h)
+        t_start = self.t if t is None else float(t)
+        if not math.isfinite(t_start):
+            _check_finite("t", t_start)
+        u1 = float(u1)
+        u2 = float(u2)
+        if not (math.isfinite(u1) and math.isfinite(u2)):
+            raise ValueError(f"u must be finite, got [{u1!r}, {u2!r}]")
+        return self._advance(t_start, h, u1, u2)
+
+    def _check_running(self) -> None:
         if self.status != "running":
             raise RuntimeError(
                 f"stepper status is {self.status!r} ({self.message}); restore a running "
                 "state with set_state before stepping"
             )
-        h = float(h)
+
+    def _check_step_length(self, h: float) -> float:
+        """Check h and plan its RK4 substeps; the plan is kept for the next step of the same h."""
         _check_finite("h", h)
         if not h > 0.0:
             raise ValueError(f"h must be > 0, got {h!r}")
-        if self.settings.method == "rk4" and h > MAX_RK4_SUBSTEPS * self.settings.max_substep:
-            # a host that asks for a huge step would otherwise hang in the substep loop
-            raise ValueError(f"h = {h!r} s needs more than {MAX_RK4_SUBSTEPS} RK4 substeps of "
-                             f"max_substep = {self.settings.max_substep!r} s; take shorter steps")
-        t_start = self.t if t is None else float(t)
-        _check_finite("t", t_start)
-        u1, u2 = _check_input(u)
+        if self._rk4:
+            if h > MAX_RK4_SUBSTEPS * self.settings.max_substep:
+                # a host that asks for a huge step would otherwise hang in the substep loop
+                raise ValueError(f"h = {h!r} s needs more than {MAX_RK4_SUBSTEPS} RK4 substeps of "
+                                 f"max_substep = {self.settings.max_substep!r} s; take shorter steps")
+            ratio = h / self.settings.max_substep
+            # the tolerance keeps h = 3 * max_substep at 3 substeps despite rounding
+            self._n_sub = max(1, math.ceil(ratio * (1.0 - 1e-12)))
+            self._dt = h / self._n_sub
+        self._checked_h = h
+        return h
+
+    def _advance(self, t_start: float, h: float, u1: float, u2: float) -> tuple[float, float, float, float]:
         try:
-            if self.settings.method == "rk4":
-                new_state, n_steps, n_rhs = self._integrate_rk4(t_start, h, u1, u2)
+            if self._rk4:
+                n_sub = self._n_sub
+                new_state = self.model.scalar_rk4(t_start, self._dt, n_sub, *self._state, u1, u2)
+                n_steps, n_rhs = n_sub, 4 * n_sub
             else:
                 new_state, n_steps, n_rhs = self._integrate_adaptive(t_start, h, u1, u2)
         except (ValueError, OverflowError, ZeroDivisionError) as error:
             # math.sin(inf), float ** overflow and a singular H end up here
             return self._fail(f"arithmetic failure at t = {t_start!r}, h = {h!r}: {error}")
-        if not all(math.isfinite(value) for value in new_state):
+        # the sum is the cheap test; an overflow of finite values is told apart element-wise
+        if not math.isfinite(sum(new_state)) and not all(map(math.isfinite, new_state)):
             return self._fail(f"non-finite state at t = {t_start + h!r} (step from t = {t_start!r})")
         self._state = new_state
         self.t = t_start + h
         self.n_steps += n_steps
         self.n_rhs += n_rhs
         self.n_calls += 1
-        return self.x
+        return new_state
 
     def _fail(self, message: str):
         self.status = "failed"
         self.message = message
         raise FloatingPointError(message)
-
-    def _integrate_rk4(self, t, h, u1, u2):
-        ratio = h / self.settings.max_substep
-        # the tolerance keeps h = 3 * max_substep at 3 substeps despite rounding
-        n_sub = max(1, math.ceil(ratio * (1.0 - 1e-12)))
-        dt = h / n_sub
-        half = 0.5 * dt
-        sixth = dt / 6.0
-        rhs = self.model.scalar_rhs
-        y0, y1, y2, y3 = self._state
-        for j in range(n_sub):
-            ts = t + j * dt
-            tm = ts + half
-            k1 = rhs(ts, y0, y1, y2, y3, u1, u2)
-            k2 = rhs(tm, y0 + half * k1[0], y1 + half * k1[1], y2 + half * k1[2], y3 + half * k1[3], u1, u2)
-            k3 = rhs(tm, y0 + half * k2[0], y1 + half * k2[1], y2 + half * k2[2], y3 + half * k2[3], u1, u2)
-            k4 = rhs(ts + dt, y0 + dt * k3[0], y1 + dt * k3[1], y2 + dt * k3[2], y3 + dt * k3[3], u1, u2)
-            y0 += sixth * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-            y1 += sixth * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            y2 += sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            y3 += sixth * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
-        return (y0, y1, y2, y3), n_sub, 4 * n_sub
 
     def _integrate_adaptive(self, t, h, u1, u2):
         rhs = self.model.scalar_rhs
