@@ -23,6 +23,7 @@ G_hat(x) strictly diagonally dominant, hence invertible, for every x.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Sequence
@@ -37,7 +38,7 @@ from .reference import ReferenceTrajectory
 __all__ = [
     "RNFCParameters", "validate_rnfc_parameters", "reference_model_matrices", "RiccatiSolution",
     "solve_riccati_like", "ControlOutput", "ParameterLayout", "RNFCController",
-    "decoupled_indirect_control",
+    "decoupled_indirect_control", "sample_layout",
 ]
 
 _STATE_FORMAT = "rnfc-controller-state/1"
@@ -378,6 +379,42 @@ def decoupled_indirect_control(g_hat, rhs, *, max_condition: float = 1e8) -> np.
     return u0 + decoupling @ u0  # (12)
 
 
+#: Relative margin of the projection's bookkeeping for the rounding of norms and sums
+#: (RNFCController._adapt): far above N eps for the largest rule grid allowed.
+_BOUND_MARGIN = 1e-9
+_GROWTH = 1.0 + _BOUND_MARGIN
+
+
+def _read_only(view: np.ndarray) -> np.ndarray:
+    view.flags.writeable = False
+    return view
+
+
+@functools.lru_cache(maxsize=None)
+def sample_layout(m: int) -> dict[str, slice]:
+    """Where each :class:`ControlOutput` field sits in the flat sample of :meth:`RNFCController.advance`.
+
+    Parameters
+    ----------
+    m : int
+        Number of outputs.
+
+    Returns
+    -------
+    dict
+        Field name -> slice, in the sample's order: u, u_direct, u_indirect,
+        robust_term (m each), error (2m), yd, dyd, ddyd, f_hat (m each), g_hat (m^2,
+        row by row), sliding (m); 11 m + m^2 values in all.
+    """
+    sizes = (("u", m), ("u_direct", m), ("u_indirect", m), ("robust_term", m), ("error", 2 * m),
+             ("yd", m), ("dyd", m), ("ddyd", m), ("f_hat", m), ("g_hat", m * m), ("sliding", m))
+    layout, start = {}, 0
+    for name, size in sizes:
+        layout[name] = slice(start, start + size)
+        start += size
+    return layout
+
+
 @dataclass(frozen=True)
 class ControlOutput:
     """What the controller computed at one (t, x).
@@ -415,6 +452,13 @@ class ControlOutput:
     f_hat: np.ndarray
     g_hat: np.ndarray
     sliding: np.ndarray
+
+    @classmethod
+    def from_sample(cls, sample, m: int) -> "ControlOutput":
+        """The output as arrays, from the flat sample of :meth:`RNFCController.advance`."""
+        fields = {name: np.array(sample[part]) for name, part in sample_layout(m).items()}
+        fields["g_hat"] = fields["g_hat"].reshape(m, m)
+        return cls(**fields)
 
 
 @dataclass(frozen=True)
@@ -466,11 +510,14 @@ class RNFCController:
     m, n, n_rules : int
         Outputs, states (2m) and fuzzy rules N.
     phi, theta : ndarray, shape (m, N)
-        Consequents of u_D and f_hat (views into one parameter matrix; assign with ``[...] =``).
+        Consequents of u_D and f_hat: read-only views into one parameter matrix.
+        Assign a whole matrix with ``controller.phi = value``; a write that bypassed
+        the setters would bypass the projection's bookkeeping.
     w : ndarray, shape (m, m, N)
         Consequents of G_hat.
     ise : ndarray, shape (m,)
-        Running integrals of e_i^2 dt (rad^2 s), the paper's figure 6.
+        Running integrals of e_i^2 dt (rad^2 s), the paper's figure 6 (a fresh array;
+        ``ise_values`` gives them as floats).
     P : ndarray, shape (2m, 2m)
         Solution of (29).
     basis : FuzzyBasis
@@ -533,25 +580,51 @@ class RNFCController:
         self._w_upper = np.where(diagonal, params.g_max, params.w_offdiag_max)[:, None] * np.ones(N)
         self._row_bound_sq = np.concatenate([np.full(m, params.theta_max ** 2), np.full(m, params.phi_max ** 2)])
         self._smallest_row_bound_sq = float(self._row_bound_sq.min())
-        self.ise = np.zeros(m)
+        self._ise = [0.0] * m
         self.n_steps = 0
-        self._last_x: np.ndarray | None = None
+        self._last_x: list[float] | None = None
 
-        # Per-step scratch buffers.
+        # Constants of the per-step path as Python floats: for m = 2 the whole control
+        # law is scalar work, and float arithmetic beats numpy calls on 2-vectors.
+        self._sliding_gains = tuple(tuple(row) for row in (self.B.T @ self.P).tolist())  # s = B^T P e
+        self._neg_inv_r = -1.0 / params.r_value  # u_r = -R^-1 s (25), R = r I
+        self._alpha1, self._alpha2 = params.alpha1, params.alpha2
+        self._lam = params.lam
+        self._gains = (params.alpha, params.beta, params.gamma)  # (26), (27), (28)
+
+        # Per-step buffers: the matching degrees of the basis (xi = degrees * scale), the
+        # estimates, the rate coefficients.  The degrees of the last step are kept for
+        # diagnostics() by swapping two buffers, not by copying.
         self._xi = np.empty(N)
         self._last_xi = np.empty(N)
-        self._rate_coefficients = np.empty(rows)
+        self._scale = 1.0
+        self._last_scale = 1.0
+        self._estimates = np.empty(rows)
+        self._coefficients = np.empty(rows)
         self._parameters_transposed = self._parameters.T
         probe = dger(0.0, np.zeros(N), np.zeros(rows), a=self._parameters_transposed,
                      overwrite_a=1)
         if not np.shares_memory(probe, self._parameters):
             raise RuntimeError("scipy.linalg.blas.dger did not update in place; the parameter update would be lost")
         self._row_sq = np.empty(2 * m)
+        self._w_row_min = np.empty(m * m)
+        self._w_row_max = np.empty(m * m)
+
+        # Projection bookkeeping (see _adapt): the bounds per row as floats, and what one
+        # step's rounding can add to a parameter's distance from its bound.
+        self._row_bounds = [params.theta_max] * m + [params.phi_max] * m
+        self._w_lower_rows = self._w_lower[:, 0].tolist()
+        self._w_upper_rows = self._w_upper[:, 0].tolist()
+        epsilon = float(np.finfo(float).eps)
+        self._ball_rounding = 4.0 * epsilon * max(params.theta_max, params.phi_max)
+        self._box_rounding = 4.0 * epsilon * max(params.g_max, params.g_min, params.w_offdiag_max)
+        self._invalidate_projection()
 
     # ----------------------------------------------------------- parameters
     @property
     def theta(self) -> np.ndarray:
-        return self._parameters[:self.m]
+        """Consequents of f_hat, shape (m, N): a read-only view; assign with ``controller.theta = value``."""
+        return _read_only(self._parameters[:self.m])
 
     @theta.setter
     def theta(self, value):
@@ -559,7 +632,8 @@ class RNFCController:
 
     @property
     def phi(self) -> np.ndarray:
-        return self._parameters[self.m:2 * self.m]
+        """Consequents of u_D, shape (m, N): a read-only view; assign with ``controller.phi = value``."""
+        return _read_only(self._parameters[self.m:2 * self.m])
 
     @phi.setter
     def phi(self, value):
@@ -567,26 +641,43 @@ class RNFCController:
 
     @property
     def w(self) -> np.ndarray:
-        return self._w_flat.reshape(self.m, self.m, self.n_rules)
+        """Consequents of G_hat, shape (m, m, N): a read-only view; assign with ``controller.w = value``."""
+        return _read_only(self._w_flat.reshape(self.m, self.m, self.n_rules))
 
     @w.setter
     def w(self, value):
         value = np.asarray(value, dtype=float)
-        if value.shape == self.w.shape:
+        target = self._w_flat.reshape(self.m, self.m, self.n_rules)
+        if value.shape == target.shape:
             flat = value.reshape(self.m * self.m, self.n_rules)
             if (flat < self._w_lower).any() or (flat > self._w_upper).any():
                 raise ValueError("w: w_ii must lie in [g_min, g_max] and |w_ij| <= w_offdiag_max (i != j), "
                                  "which keeps G_hat invertible")
-        self._assign("w", self.w, value)
+        self._assign("w", target, value)
 
-    @staticmethod
-    def _assign(name, target, value):
+    @property
+    def ise(self) -> np.ndarray:
+        """Running integrals of e_i^2 dt (rad^2 s), shape (m,): a fresh array."""
+        return np.array(self._ise)
+
+    @property
+    def ise_values(self) -> tuple[float, ...]:
+        """The same integrals as Python floats (for the per-step paths)."""
+        return tuple(self._ise)
+
+    def _assign(self, name, target, value):
         value = np.asarray(value, dtype=float)
         if value.shape != target.shape:
             raise ValueError(f"{name}: expected shape {target.shape}, got {value.shape}")
         if not np.isfinite(value).all():
             raise ValueError(f"{name}: must be finite")
         target[...] = value
+        self._invalidate_projection()
+
+    def _invalidate_projection(self) -> None:
+        """The parameters changed outside a step: the next step projects exactly."""
+        self._ball_slack = self._box_slack = -1.0
+        self._ball_moved = self._box_moved = 0.0
 
     def input_names(self) -> tuple[str, ...]:
         """Names of the fuzzy inputs for rule tables: q1, dq1, q2, dq2, ... (x = [y1, y1', ...])."""
@@ -620,7 +711,8 @@ class RNFCController:
         if target in ("phi", "theta"):
             if not (isinstance(index, (int, np.integer)) and 0 <= index < m):
                 raise ValueError(f"index: must be an output index in [0, {m}) for {target}, got {index!r}")
-            getattr(self, target)[index] = values
+            self._parameters[(0 if target == "theta" else m) + index] = values
+            self._invalidate_projection()
         elif target == "w":
             if not (isinstance(index, tuple) and len(index) == 2 and all(0 <= k < m for k in index)):
                 raise ValueError(f"index: must be a pair (i, j) in [0, {m})^2 for w, got {index!r}")
@@ -628,7 +720,8 @@ class RNFCController:
             if (values < self._w_lower[row]).any() or (values > self._w_upper[row]).any():
                 raise ValueError(f"rules: consequents of w{index} must lie in "
                                  f"[{self._w_lower[row, 0]}, {self._w_upper[row, 0]}] (g_min/g_max/w_offdiag_max)")
-            self.w[index] = values
+            self._w_flat[row] = values
+            self._invalidate_projection()
         else:
             raise ValueError(f"target: must be 'phi', 'theta' or 'w', got {target!r}")
 
@@ -646,6 +739,7 @@ class RNFCController:
         if vector.shape != (self.layout.size,):
             raise ValueError(f"vector: expected shape ({self.layout.size},), got {vector.shape}")
         self._parameters.reshape(-1)[:] = vector
+        self._invalidate_projection()
 
     # -------------------------------------------------------------- control
     def control(self, t: float, x, *, reference=None) -> ControlOutput:
@@ -664,77 +758,11 @@ class RNFCController:
         -------
         ControlOutput
         """
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.n,):
-            raise ValueError(f"x: expected shape ({self.n},), got {x.shape}")
-        if reference is None:
-            yd, dyd, ddyd = self.reference.evaluate(t)
-        else:
-            yd, dyd, ddyd = self._check_reference(reference)
-        m, n = self.m, self.n
-        signals = np.concatenate((yd, dyd, ddyd, x))
-        # One matvec gives e (2), s = B^T P e, u_r (25) and yd'' + Lambda^T e - u_r.
-        linear = self._signal_map @ signals
-        error = linear[:n]
-        sliding = linear[n:n + m]
-        robust_term = linear[n + m:n + 2 * m]
+        return ControlOutput.from_sample(self._sample(t, self._state_values(x), reference), self.m)
 
-        xi = self.basis.evaluate(x, out=self._xi)
-        estimates = self._parameters @ xi
-        f_hat = estimates[:m]
-        g_hat = estimates[2 * m:].reshape(m, m)
-        rhs = linear[n + 2 * m:] - f_hat  # bracket of (15), (20)
-        if m == 2:
-            a, b, c, d = estimates[2 * m:].tolist()
-            r0, r1 = rhs.tolist()
-            s0, s1 = robust_term.tolist()
-            p0, p1 = estimates[m:2 * m].tolist()
-            det = a * d - b * c
-            ui0, ui1 = (d * r0 - b * r1) / det, (a * r1 - c * r0) / det  # (15)
-            ud0, ud1 = p0 - (d * s0 - b * s1) / det, p1 - (a * s1 - c * s0) / det  # (16)
-            lam = self.params.lam
-            u_indirect = np.array((ui0, ui1))
-            u_direct = np.array((ud0, ud1))
-            u = np.array((lam * ud0 + (1.0 - lam) * ui0, lam * ud1 + (1.0 - lam) * ui1))  # (17)
-        else:
-            solved = np.linalg.solve(g_hat, np.column_stack([rhs, robust_term]))
-            u_indirect = solved[:, 0]
-            u_direct = estimates[m:2 * m] - solved[:, 1]
-            lam = self.params.lam
-            u = lam * u_direct + (1.0 - lam) * u_indirect  # (17)
-        return ControlOutput(u=u, u_direct=u_direct, u_indirect=u_indirect, robust_term=robust_term,
-                             error=error, yd=signals[:m], dyd=signals[m:2 * m], ddyd=signals[2 * m:3 * m],
-                             f_hat=f_hat, g_hat=g_hat, sliding=sliding)
-
-    def _check_reference(self, reference):
-        if len(reference) != 3:
-            raise ValueError("reference: expected a tuple (yd, dyd, ddyd)")
-        arrays = tuple(np.asarray(r, dtype=float) for r in reference)
-        for name, value in zip(("yd", "dyd", "ddyd"), arrays):
-            if value.shape != (self.m,):
-                raise ValueError(f"reference: {name} must have shape ({self.m},), got {value.shape}")
-        return arrays
-
-    def _rate_coefficients_of(self, out: ControlOutput) -> np.ndarray:
-        """Per-row coefficients c with d(parameters)/dt = c xi^T, laws (26)-(28)."""
-        m = self.m
-        p = self.params
-        coefficients = self._rate_coefficients
-        if m == 2:
-            s0, s1 = out.sliding.tolist()
-            a, b, c, d = out.g_hat.ravel().tolist()
-            u0, u1 = out.u_indirect.tolist()
-            coefficients[:] = (-p.beta * s0, -p.beta * s1,  # (27)
-                               p.alpha * (a * s0 + c * s1), p.alpha * (b * s0 + d * s1),  # (26), (G_hat^T s)_i
-                               -p.gamma * s0 * u0, -p.gamma * s0 * u1,  # (28)
-                               -p.gamma * s1 * u0, -p.gamma * s1 * u1)
-            return coefficients
-        s = out.sliding
-        np.multiply(s, -p.beta, out=coefficients[:m])  # (27)
-        np.dot(out.g_hat.T, s, out=coefficients[m:2 * m])  # K = B G_hat: k_i^T P e = (G_hat^T s)_i
-        coefficients[m:2 * m] *= p.alpha  # (26)
-        np.multiply.outer(s * -p.gamma, out.u_indirect, out=coefficients[2 * m:].reshape(m, m))  # (28)
-        return coefficients
+    def control_sample(self, t: float, x, *, reference=None) -> tuple[float, ...]:
+        """:meth:`control` as the flat sample of :meth:`advance` (Python floats); changes no state."""
+        return self._sample(t, self._state_values(x), reference)
 
     def step(self, t: float, h: float, x, *, reference=None) -> ControlOutput:
         """Compute the control at (t, x), then advance parameters and ise over [t, t + h].
@@ -762,41 +790,223 @@ class RNFCController:
         FloatingPointError
             A non-finite control; the state is left unchanged.
         """
+        return ControlOutput.from_sample(self.advance(t, h, x, reference=reference), self.m)
+
+    def advance(self, t: float, h: float, x, *, reference=None) -> tuple[float, ...]:
+        """:meth:`step` for the per-step paths: the sample as Python floats, no arrays built.
+
+        Same arguments, effect and errors as :meth:`step`.
+
+        Returns
+        -------
+        tuple of float
+            The values of the :class:`ControlOutput` that :meth:`step` returns, flat, in
+            the order of :func:`sample_layout` (u, u_direct, u_indirect, robust_term,
+            error, yd, dyd, ddyd, f_hat, g_hat row by row, sliding).
+        """
         if not (math.isfinite(h) and h > 0.0):
             raise ValueError(f"h: step length must be finite and > 0, got {h!r}")
-        x = np.asarray(x, dtype=float)
+        values = self._state_values(x)
         # the sum is the cheap test; an overflow of finite values is told apart element-wise
-        if not math.isfinite(float(np.add.reduce(x, axis=None))) and not np.isfinite(x).all():
-            raise ValueError(f"x: must be finite, got {x.tolist()}")
-        out = self.control(t, x, reference=reference)
-        if not math.isfinite(float(np.add.reduce(out.u))):
-            raise FloatingPointError(f"t = {t!r}: non-finite control u = {out.u.tolist()}; state kept")
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+            raise ValueError(f"x: must be finite, got {values}")
+        sample = self._sample(t, values, reference)
+        m = self.m
+        if not math.isfinite(sum(sample[:m])):
+            raise FloatingPointError(f"t = {t!r}: non-finite control u = {list(sample[:m])}; state kept")
         if self.params.adaptation:
-            coefficients = self._rate_coefficients_of(out)
-            # Explicit Euler, parameters += h c xi^T: a BLAS rank-1 update in place
-            # (dger on the Fortran-ordered transpose of the C-ordered matrix).
-            dger(h, self._xi, coefficients, a=self._parameters_transposed, overwrite_a=1)
-            self._project()
-        ise = self.ise
-        for i, e_i in enumerate(out.error[0::2].tolist()):  # m terms, not rules
+            self._adapt(h, sample)
+        ise = self._ise
+        for i in range(m):  # m terms, not rules; left rectangle rule
+            e_i = sample[4 * m + 2 * i]
             ise[i] += h * e_i * e_i
-        self._last_x = x.copy()
-        self._last_xi[:] = self._xi
+        # the degrees just used become the last step's (for diagnostics); the other buffer is scratch
+        self._xi, self._last_xi = self._last_xi, self._xi
+        self._last_scale = self._scale
+        self._last_x = values
         self.n_steps += 1
-        return out
+        return sample
 
-    def _project(self):
-        """Projection onto the bounded sets of (21)-(23) (see the module docstring)."""
+    def _state_values(self, x) -> list[float]:
+        """x as a list of 2m Python floats, or ValueError naming the shape."""
+        n = self.n
+        if isinstance(x, (list, tuple)) and len(x) == n:
+            return [float(value) for value in x]
+        array = np.asarray(x, dtype=float)
+        if array.shape != (n,):
+            raise ValueError(f"x: expected shape ({n},), got {array.shape}")
+        return array.tolist()
+
+    def _reference_values(self, reference) -> tuple[float, ...]:
+        """An external (yd, dyd, ddyd) as 3m floats, checked like the internal one."""
+        if len(reference) != 3:
+            raise ValueError("reference: expected a tuple (yd, dyd, ddyd)")
+        flat = []
+        for name, value in zip(("yd", "dyd", "ddyd"), reference):
+            array = np.asarray(value, dtype=float)
+            if array.shape != (self.m,):
+                raise ValueError(f"reference: {name} must have shape ({self.m},), got {array.shape}")
+            flat.extend(array.tolist())
+        return tuple(flat)
+
+    def _sample(self, t: float, x: list[float], reference) -> tuple[float, ...]:
+        """Everything the control law computes at (t, x), flat as :func:`sample_layout`.
+
+        Writes only scratch: the degrees into ``_xi``, the estimates, and ``_scale``
+        (xi = degrees * scale).
+        """
+        if self.m != 2:
+            return self._sample_general(t, x, reference)
+        q1, dq1, q2, dq2 = x
+        if reference is None:
+            yd1, yd2, dyd1, dyd2, ddyd1, ddyd2 = self.reference.evaluate_flat(t)
+        else:
+            yd1, yd2, dyd1, dyd2, ddyd1, ddyd2 = self._reference_values(reference)
+        e1 = yd1 - q1  # e = yd - y (2)
+        de1 = dyd1 - dq1
+        e2 = yd2 - q2
+        de2 = dyd2 - dq2
+        (k11, k12, k13, k14), (k21, k22, k23, k24) = self._sliding_gains
+        s1 = k11 * e1 + k12 * de1 + k13 * e2 + k14 * de2  # s = B^T P e
+        s2 = k21 * e1 + k22 * de1 + k23 * e2 + k24 * de2
+        ur1 = s1 * self._neg_inv_r  # (25)
+        ur2 = s2 * self._neg_inv_r
+        # One product with the stacked (8, N) parameter matrix gives f_hat, phi xi and G_hat.
+        scale = 1.0 / self.basis.matching_degrees(x, self._xi)
+        self._scale = scale
+        f1, f2, p1, p2, a, b, c, d = np.dot(self._parameters, self._xi, out=self._estimates).tolist()
+        f1 *= scale
+        f2 *= scale
+        p1 *= scale
+        p2 *= scale
+        a *= scale
+        b *= scale
+        c *= scale
+        d *= scale
+        alpha1, alpha2 = self._alpha1, self._alpha2
+        r1 = ddyd1 + alpha2 * e1 + alpha1 * de1 - ur1 - f1  # bracket of (15), (20)
+        r2 = ddyd2 + alpha2 * e2 + alpha1 * de2 - ur2 - f2
+        det = a * d - b * c  # > 0: the projection keeps G_hat diagonally dominant
+        ui1 = (d * r1 - b * r2) / det  # (15)
+        ui2 = (a * r2 - c * r1) / det
+        ud1 = p1 - (d * ur1 - b * ur2) / det  # (16)
+        ud2 = p2 - (a * ur2 - c * ur1) / det
+        lam = self._lam
+        u1 = lam * ud1 + (1.0 - lam) * ui1  # (17)
+        u2 = lam * ud2 + (1.0 - lam) * ui2
+        return (u1, u2, ud1, ud2, ui1, ui2, ur1, ur2, e1, de1, e2, de2, yd1, yd2, dyd1, dyd2,
+                ddyd1, ddyd2, f1, f2, a, b, c, d, s1, s2)
+
+    def _sample_general(self, t: float, x: list[float], reference) -> tuple[float, ...]:
+        """:meth:`_sample` for any m, with numpy vectors and a linear solve of (15)-(16)."""
+        m, n = self.m, self.n
+        flat = self.reference.evaluate_flat(t) if reference is None else self._reference_values(reference)
+        signals = np.array(flat + tuple(x))
+        # One matvec gives e (2), s = B^T P e, u_r (25) and yd'' + Lambda^T e - u_r.
+        linear = self._signal_map @ signals
+        error = linear[:n]
+        sliding = linear[n:n + m]
+        robust_term = linear[n + m:n + 2 * m]
+        scale = 1.0 / self.basis.matching_degrees(x, self._xi)
+        self._scale = scale
+        estimates = np.dot(self._parameters, self._xi, out=self._estimates) * scale
+        f_hat = estimates[:m]
+        g_hat = estimates[2 * m:].reshape(m, m)
+        rhs = linear[n + 2 * m:] - f_hat  # bracket of (15), (20)
+        solved = np.linalg.solve(g_hat, np.column_stack([rhs, robust_term]))
+        u_indirect = solved[:, 0]  # (15)
+        u_direct = estimates[m:2 * m] - solved[:, 1]  # (16)
+        u = self._lam * u_direct + (1.0 - self._lam) * u_indirect  # (17)
+        return tuple(np.concatenate((u, u_direct, u_indirect, robust_term, error, signals[:3 * m], f_hat,
+                                     estimates[2 * m:], sliding)).tolist())
+
+    def _rate_coefficients(self, sliding, g_flat, u_indirect) -> list[float]:
+        """Per-row coefficients c with d(parameters)/dt = c xi^T, laws (26)-(28).
+
+        Parameters
+        ----------
+        sliding, g_flat, u_indirect : sequence of float
+            s = B^T P e (m), G_hat row by row (m^2) and u_I (m) of the sample.
+
+        Returns
+        -------
+        list of float, length 2m + m^2
+            In the row order of the parameter matrix (theta, phi, w).
+        """
+        alpha, beta, gamma = self._gains
+        if self.m == 2:
+            s0, s1 = sliding
+            a, b, c, d = g_flat
+            u0, u1 = u_indirect
+            return [-beta * s0, -beta * s1,  # (27)
+                    alpha * (a * s0 + c * s1), alpha * (b * s0 + d * s1),  # (26), (G_hat^T s)_i
+                    -gamma * s0 * u0, -gamma * s0 * u1,  # (28)
+                    -gamma * s1 * u0, -gamma * s1 * u1]
+        m = self.m
+        s = np.array(sliding)
+        g_hat = np.array(g_flat).reshape(m, m)
+        # K = B G_hat: k_i^T P e = (G_hat^T s)_i
+        return np.concatenate((-beta * s, alpha * (g_hat.T @ s),  # (27), (26)
+                               np.multiply.outer(s * -gamma, np.array(u_indirect)).ravel())).tolist()  # (28)
+
+    def _adapt(self, h: float, sample: tuple[float, ...]) -> None:
+        """One explicit Euler step of (26)-(28) at the sample, then the projection (21)-(23).
+
+        The projection is exact, as if applied after every step, but it costs nothing
+        while no parameter can have left its set.  Since the last exact projection, a
+        row of phi or theta has moved by at most the sum of h |c_r| ||xi|| and an entry
+        of w by the sum of h |c_r| max xi (c from :meth:`_rate_coefficients`), with
+        ||xi||^2 <= max xi <= min(1, 1 / sum of degrees) because xi is a convex weight
+        vector of degrees <= 1.  While that movement, plus what rounding can add, stays
+        below the distance to the bounds measured at the last exact projection, every
+        parameter is provably inside its set and the projection would change nothing.
+        """
+        m = self.m
+        coefficients = self._rate_coefficients(sample[-m:], sample[10 * m:10 * m + m * m],
+                                                sample[2 * m:3 * m])
+        self._coefficients[:] = coefficients
+        scale = self._scale
+        # Explicit Euler, parameters += h c xi^T with xi = degrees * scale: a BLAS rank-1
+        # update in place (dger on the Fortran-ordered transpose of the C-ordered matrix).
+        dger(h * scale, self._xi, self._coefficients, a=self._parameters_transposed, overwrite_a=1)
+        peak = (scale if scale < 1.0 else 1.0) * _GROWTH  # bound on every xi_k
+        self._ball_moved += h * max(map(abs, coefficients[:2 * m])) * math.sqrt(peak) + self._ball_rounding
+        if self._ball_moved > self._ball_slack:
+            self._project_balls()
+        self._box_moved += h * max(map(abs, coefficients[2 * m:])) * peak + self._box_rounding
+        if self._box_moved > self._box_slack:
+            self._project_box()
+
+    def _project_balls(self) -> None:
+        """Each row of theta and phi onto its Euclidean ball ((21)-(22)); measures the slack left."""
         m = self.m
         rows = self._parameters[:2 * m]
-        np.einsum("ij,ij->i", rows, rows, out=self._row_sq)
-        if max(self._row_sq.tolist()) > self._smallest_row_bound_sq:
+        row_sq = np.einsum("ij,ij->i", rows, rows, out=self._row_sq).tolist()
+        if max(row_sq) > self._smallest_row_bound_sq:
             outside = self._row_sq > self._row_bound_sq
             if outside.any():
                 scale = np.sqrt(self._row_bound_sq[outside] / self._row_sq[outside])
                 rows[outside] *= scale[:, None]
-        np.maximum(self._w_flat, self._w_lower, out=self._w_flat)
-        np.minimum(self._w_flat, self._w_upper, out=self._w_flat)
+                row_sq = np.einsum("ij,ij->i", rows, rows, out=self._row_sq).tolist()
+        # the margin covers the rounding of the norms themselves (relative N eps)
+        self._ball_slack = min(bound * (1.0 - _BOUND_MARGIN) - math.sqrt(sq) * (1.0 + _BOUND_MARGIN)
+                               for bound, sq in zip(self._row_bounds, row_sq))
+        self._ball_moved = 0.0
+
+    def _project_box(self) -> None:
+        """w onto its box ((23)), which keeps G_hat invertible; measures the slack left."""
+        w = self._w_flat
+        lows = np.minimum.reduce(w, axis=1, out=self._w_row_min).tolist()
+        highs = np.maximum.reduce(w, axis=1, out=self._w_row_max).tolist()
+        lower, upper = self._w_lower_rows, self._w_upper_rows
+        if any(map(float.__lt__, lows, lower)) or any(map(float.__gt__, highs, upper)):
+            np.maximum(w, self._w_lower, out=w)
+            np.minimum(w, self._w_upper, out=w)
+            lows = np.minimum.reduce(w, axis=1, out=self._w_row_min).tolist()
+            highs = np.maximum.reduce(w, axis=1, out=self._w_row_max).tolist()
+        self._box_slack = min(min(low - bottom, top - high)
+                              for low, high, bottom, top in zip(lows, highs, lower, upper)) - self._box_rounding
+        self._box_moved = 0.0
 
     def parameter_rates(self, out: ControlOutput, x) -> np.ndarray:
         """Rates (26)-(28) at (out, x) under the continuous projection, flat as :meth:`pack_parameters`.
@@ -819,7 +1029,8 @@ class RNFCController:
             return np.zeros(self.layout.size)
         m = self.m
         xi = self.basis.evaluate(np.asarray(x, dtype=float))
-        coefficients = self._rate_coefficients_of(out).copy()
+        coefficients = np.array(self._rate_coefficients(out.sliding.tolist(), out.g_hat.ravel().tolist(),
+                                                        out.u_indirect.tolist()))
         rates = coefficients[:, None] * xi[None, :]
         rows = self._parameters[:2 * m]
         row_sq = np.einsum("ij,ij->i", rows, rows)
@@ -874,18 +1085,19 @@ class RNFCController:
             ``phi_norm``, ``theta_norm``, ``w_norm`` (Frobenius) and ``g_hat_margin``.
         """
         if x is not None:
-            xi = self.basis.evaluate(np.asarray(x, dtype=float))
+            g_flat = self._w_flat @ self.basis.evaluate(np.asarray(x, dtype=float))
         elif self._last_x is not None:
-            xi = self._last_xi  # the basis at the last stepped x, kept by step()
+            # the degrees at the last stepped x, kept by advance()
+            g_flat = (self._w_flat @ self._last_xi) * self._last_scale
         else:
-            xi = self.basis.evaluate(np.zeros(self.n))
+            g_flat = self._w_flat @ self.basis.evaluate(np.zeros(self.n))
         m = self.m
         row_sq = np.einsum("ij,ij->i", self._parameters, self._parameters).tolist()
         return {
             "phi_norm": math.sqrt(sum(row_sq[m:2 * m])),
             "theta_norm": math.sqrt(sum(row_sq[:m])),
             "w_norm": math.sqrt(sum(row_sq[2 * m:])),
-            "g_hat_margin": self._margin(self._w_flat @ xi),
+            "g_hat_margin": self._margin(g_flat),
         }
 
     # ---------------------------------------------------------------- state
@@ -896,9 +1108,9 @@ class RNFCController:
             "m": self.m,
             "n_rules": self.n_rules,
             "parameters": self._parameters.tolist(),
-            "ise": self.ise.tolist(),
+            "ise": list(self._ise),
             "n_steps": self.n_steps,
-            "last_x": None if self._last_x is None else self._last_x.tolist(),
+            "last_x": None if self._last_x is None else list(self._last_x),
         }
 
     def set_state(self, state: dict) -> None:
@@ -915,9 +1127,15 @@ class RNFCController:
         if not (np.isfinite(parameters).all() and np.isfinite(ise).all()):
             raise ValueError("state: parameters and ise must be finite")
         last_x = state.get("last_x")
+        if last_x is not None:
+            last_x = np.asarray(last_x, dtype=float)
+            if last_x.shape != (self.n,) or not np.isfinite(last_x).all():
+                raise ValueError(f"state: last_x must be {self.n} finite values")
+            last_x = last_x.tolist()
         self._parameters[...] = parameters
-        self.ise[...] = ise
+        self._invalidate_projection()
+        self._ise = ise.tolist()
         self.n_steps = int(state["n_steps"])
-        self._last_x = None if last_x is None else np.asarray(last_x, dtype=float)
-        if self._last_x is not None:
-            self.basis.evaluate(self._last_x, out=self._last_xi)
+        self._last_x = last_x
+        if last_x is not None:
+            self._last_scale = 1.0 / self.basis.matching_degrees(last_x, self._last_xi)

@@ -357,9 +357,9 @@ class _OneLawFlipped(RNFCController):
         super().__init__(params)
         self._flipped = self.rows[law]
 
-    def _rate_coefficients_of(self, out):
-        coefficients = super()._rate_coefficients_of(out)
-        coefficients[self._flipped] *= -1.0
+    def _rate_coefficients(self, sliding, g_flat, u_indirect):
+        coefficients = super()._rate_coefficients(sliding, g_flat, u_indirect)
+        coefficients[self._flipped] = [-value for value in coefficients[self._flipped]]
         return coefficients
 
 
