@@ -38,7 +38,7 @@ from scipy.integrate import solve_ivp
 from .pendulum import (DEFAULT_DIVERGENCE_LIMIT, PendulumModel, PendulumParameters, PendulumStepper,
                        StepperSettings)
 from .reference import ReferenceTrajectory
-from .rnfc import RNFCController, RNFCParameters
+from .rnfc import RNFCController, RNFCParameters, sample_layout
 
 #: the paper's initial state x(0) = [q1, dq1, q2, dq2] (section 6)
 PAPER_INITIAL_STATE = (0.2, 0.0, 0.2, 0.0)
@@ -184,53 +184,39 @@ class ClosedLoopTrace:
         return cols
 
 
+# Where the recorded controller outputs sit in a controller sample (RNFCController.advance).
+_LAYOUT = sample_layout(2)
+_U1, _U2 = _LAYOUT["u"].start, _LAYOUT["u"].start + 1
+_YD1, _YD2 = _LAYOUT["yd"].start, _LAYOUT["yd"].start + 1
+_E1, _E2 = _LAYOUT["error"].start, _LAYOUT["error"].start + 2  # e = [e1, e1', e2, e2']
+_UR1, _UR2 = _LAYOUT["robust_term"].start, _LAYOUT["robust_term"].start + 1
+
+
 class _Recorder:
-    """Preallocated sample storage for :func:`simulate_sampled`."""
+    """Preallocated sample storage for the closed-loop simulations: one row per sample.
+
+    Columns: time, the 4 states, the energy, u (2), qd (2), e (2), ise (2), u_r (2).
+    """
 
     def __init__(self, n_samples: int):
         self.n = 0
-        self.time = np.empty(n_samples)
-        self.state = np.empty((n_samples, 4))
-        self.energy = np.empty(n_samples)
-        self.control = np.empty((n_samples, 2))
-        self.reference = np.empty((n_samples, 2))
-        self.error = np.empty((n_samples, 2))
-        self.ise = np.empty((n_samples, 2))
-        self.robust_term = np.empty((n_samples, 2))
+        self.rows = np.empty((n_samples, 16))
 
-    def record(self, t, x, energy, ctrl):
-        n = self.n
-        self.time[n] = t
-        self.state[n] = x
-        self.energy[n] = energy
-        self.control[n] = ctrl.u
-        self.reference[n] = ctrl.yd
-        self.error[n] = ctrl.error[0::2]
-        self.ise[n] = ctrl.ise
-        self.robust_term[n] = ctrl.robust_term
-        self.n = n + 1
+    def record(self, t: float, x, energy: float, sample: tuple[float, ...], ise) -> None:
+        """One sample from Python floats: the state x, the controller sample and its ise."""
+        self.rows[self.n] = (t, x[0], x[1], x[2], x[3], energy, sample[_U1], sample[_U2], sample[_YD1],
+                             sample[_YD2], sample[_E1], sample[_E2], ise[0], ise[1], sample[_UR1], sample[_UR2])
+        self.n += 1
 
     def trace(self, completed=True, message=""):
-        n = self.n
-        return ClosedLoopTrace(self.time[:n], self.state[:n], self.energy[:n], self.control[:n],
-                               self.reference[:n], self.error[:n], self.ise[:n],
-                               self.robust_term[:n], completed, message)
+        rows = self.rows[:self.n]
 
+        def columns(first, count):
+            return np.ascontiguousarray(rows[:, first:first + count])
 
-@dataclass(frozen=True)
-class _ControllerOutputs:
-    """What the controller instance presents on its outputs between steps."""
-
-    u: np.ndarray
-    yd: np.ndarray
-    error: np.ndarray
-    robust_term: np.ndarray
-    ise: np.ndarray
-
-
-def _outputs(out, ise) -> _ControllerOutputs:
-    return _ControllerOutputs(out.u.copy(), out.yd.copy(), out.error.copy(),
-                              out.robust_term.copy(), np.array(ise, dtype=float))
+        return ClosedLoopTrace(columns(0, 1)[:, 0], columns(1, 4), columns(5, 1)[:, 0], columns(6, 2),
+                               columns(8, 2), columns(10, 2), columns(12, 2), columns(14, 2),
+                               completed, message)
 
 
 def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: SamplingScheme = SamplingScheme(),
@@ -256,25 +242,22 @@ def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: Samplin
     plant = PendulumStepper(model, np.asarray(setup.initial_state, float), t0=t0, settings=setup.stepper)
     controller = RNFCController(setup.controller, reference=setup.reference)
     m_ctrl, m_plant = scheme.controller_multiple, scheme.plant_multiple
+    h_ctrl, h_plant = m_ctrl * h, m_plant * h
     gauss_seidel = scheme.coupling == "gauss-seidel"
     controller_first = scheme.order[0] == "controller"
+    # the per-step calls of both models take and give Python floats (no arrays per step)
+    advance_controller, advance_plant = controller.advance, plant.advance
 
-    # what each instance presents on its outputs, and what the buffer passes on
-    plant_outputs = plant.x
-    ctrl_outputs = _outputs(controller.control(t0, plant_outputs), np.zeros(2))
-    buffered_x, buffered_u = plant_outputs, ctrl_outputs.u
+    # what each instance presents on its outputs, and what the buffer passes on: the
+    # plant's state and the controller's last sample (u = its first two values)
+    plant_outputs = tuple(plant.x.tolist())
+    ctrl_sample = controller.control_sample(t0, plant_outputs)
+    buffered_x, buffered_u = plant_outputs, ctrl_sample
 
     n_steps = scheme.n_steps
-    recorder = _Recorder(n_steps // scheme.record_every + 1)
-    recorder.record(t0, plant_outputs, model.energy(plant_outputs), ctrl_outputs)
-
-    def step_controller(t, x_in):
-        out = controller.step(t, m_ctrl * h, x_in)
-        return _outputs(out, controller.ise)
-
-    def step_plant(t, u_in):
-        plant.step(u_in, m_plant * h, t=t)
-        return plant.x
+    record_every = scheme.record_every
+    recorder = _Recorder(n_steps // record_every + 1)
+    recorder.record(t0, plant_outputs, model.scalar_energy(*plant_outputs), ctrl_sample, (0.0, 0.0))
 
     for k in range(n_steps):
         t = t0 + k * h
@@ -283,19 +266,17 @@ def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: Samplin
             if gauss_seidel:
                 for first in (controller_first, not controller_first):
                     if first and ctrl_steps:
-                        ctrl_outputs = step_controller(t, buffered_x)
-                        buffered_u = ctrl_outputs.u
+                        ctrl_sample = buffered_u = advance_controller(t, h_ctrl, buffered_x)
                     elif not first and plant_steps:
-                        plant_outputs = step_plant(t, buffered_u)
-                        buffered_x = plant_outputs
+                        plant_outputs = buffered_x = advance_plant(buffered_u[_U1], buffered_u[_U2], h_plant, t)
             else:
                 x_in, u_in = buffered_x, buffered_u
                 if ctrl_steps:
-                    ctrl_outputs = step_controller(t, x_in)
+                    ctrl_sample = advance_controller(t, h_ctrl, x_in)
                 if plant_steps:
-                    plant_outputs = step_plant(t, u_in)
+                    plant_outputs = advance_plant(u_in[_U1], u_in[_U2], h_plant, t)
                 if (k + 1) % m_ctrl == 0:
-                    buffered_u = ctrl_outputs.u
+                    buffered_u = ctrl_sample
                 if (k + 1) % m_plant == 0:
                     buffered_x = plant_outputs
         except (FloatingPointError, ValueError) as exc:
@@ -303,8 +284,10 @@ def simulate_sampled(setup: ClosedLoopSetup = ClosedLoopSetup(), scheme: Samplin
         if abs(plant_outputs[0]) > divergence_limit or abs(plant_outputs[2]) > divergence_limit:
             return recorder.trace(False, f"t = {t:.9g} s: the step to t = {t0 + (k + 1) * h:.9g} s "
                                          f"ends beyond divergence_limit = {divergence_limit} rad")
-        if (k + 1) % scheme.record_every == 0:
-            recorder.record(t0 + (k + 1) * h, plant_outputs, model.energy(plant_outputs), ctrl_outputs)
+        if (k + 1) % record_every == 0:
+            # the controller's ise changes only when it steps: the value after its last step
+            recorder.record(t0 + (k + 1) * h, plant_outputs, model.scalar_energy(*plant_outputs), ctrl_sample,
+                            controller.ise_values)
     return recorder.trace()
 
 
@@ -365,6 +348,7 @@ def simulate_continuous(setup: ClosedLoopSetup = ClosedLoopSetup(), *, stop_time
     for j, t in enumerate(sol.t):
         z = sol.y[:, j]
         controller.unpack_parameters(z[4:4 + n_param])
-        out = controller.control(t, z[:4])
-        recorder.record(t, z[:4], model.energy(z[:4]), _outputs(out, z[4 + n_param:]))
+        x = z[:4].tolist()
+        recorder.record(float(t), x, model.scalar_energy(*x), controller.control_sample(t, x),
+                        z[4 + n_param:].tolist())
     return recorder.trace(sol.success, "" if sol.success else sol.message)
