@@ -24,7 +24,7 @@ from pythonfmu.enums import Fmi2Status
 
 from fmu_src.reference import ReferenceTrajectory, Sinusoid
 from fmu_src.rnfc import RNFCController as RNFCModel
-from fmu_src.rnfc import RNFCParameters
+from fmu_src.rnfc import RNFCParameters, sample_layout
 from fmu_common.fmi_base import ProjectSlave, VariableSpec
 
 #: Filled in by the build; None when the adapter runs from the source tree.
@@ -48,6 +48,7 @@ REFERENCE_INPUTS = tuple(
 )
 INPUTS = STATE_INPUTS + REFERENCE_INPUTS
 _INPUT_NAMES = tuple(spec.name for spec in INPUTS)
+_STATE_INPUT_NAMES = tuple(spec.name for spec in STATE_INPUTS)
 
 OUTPUTS = (
     VariableSpec("u1", "Real", "output", "control force u1 (17), held over the step that computed it", "N"),
@@ -112,6 +113,11 @@ PARAMETERS = DESIGN_PARAMETERS + REFERENCE_PARAMETERS + (
 )
 
 _OUTPUT_INDEX = {spec.name: index for index, spec in enumerate(OUTPUTS)}
+
+# Where the outputs u1, u2, qd1, qd2, e1, e2, ur1, ur2 sit in a controller sample
+# (fmu_src.rnfc.RNFCController.advance); e = [e1, e1', e2, e2'].
+_LAYOUT = sample_layout(2)
+_U, _YD, _E, _UR = (_LAYOUT[name].start for name in ("u", "yd", "error", "robust_term"))
 
 
 def _parameter_defaults() -> dict:
@@ -178,12 +184,11 @@ class RNFCController(ProjectSlave):
         )
 
     @staticmethod
-    def _output_list(out, ise, diagnostics) -> list[float]:
-        e = out.error
+    def _output_list(sample, ise, diagnostics) -> list[float]:
+        """The outputs, in OUTPUTS order, from a controller sample (floats) and the ise."""
         return [
-            float(out.u[0]), float(out.u[1]), float(out.yd[0]), float(out.yd[1]),
-            float(e[0]), float(e[2]), float(ise[0]), float(ise[1]),
-            float(out.robust_term[0]), float(out.robust_term[1]),
+            sample[_U], sample[_U + 1], sample[_YD], sample[_YD + 1], sample[_E], sample[_E + 2],
+            ise[0], ise[1], sample[_UR], sample[_UR + 1],
         ] + ([None] * len(_DIAGNOSTICS) if diagnostics is None
              else [diagnostics[name] for name in _DIAGNOSTICS])
 
@@ -212,8 +217,8 @@ class RNFCController(ProjectSlave):
             try:
                 controller = self._make_controller()
                 x = self._state_input()
-                out = controller.control(self._start_time, x, reference=self._external_reference())
-                self._preview = self._output_list(out, (0.0, 0.0), controller.diagnostics(x=x))
+                sample = controller.control_sample(self._start_time, x, reference=self._external_reference())
+                self._preview = self._output_list(sample, (0.0, 0.0), controller.diagnostics(x=x))
             except (ValueError, FloatingPointError, ZeroDivisionError):
                 # invalid parameters (exitInitializationMode reports them) or inputs not set yet
                 self._preview = [math.nan] * len(OUTPUTS)
@@ -235,24 +240,21 @@ class RNFCController(ProjectSlave):
     # ------------------------------------------------------------------ stepping
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
-        x = self._state_input()
-        if self._v_external_reference:
-            problem = self._check_finite_inputs(
-                _INPUT_NAMES, x + [getattr(self, "_v_" + spec.name) for spec in REFERENCE_INPUTS],
-                current_time)
-        else:
-            problem = self._check_finite_inputs(_INPUT_NAMES, x, current_time)
+        # set_real checked the inputs when they were set; the reference inputs count
+        # only when they are used
+        problem = self._nonfinite_input_problem(
+            _INPUT_NAMES if self._v_external_reference else _STATE_INPUT_NAMES, current_time)
         if problem is not None:
             self.log(problem, Fmi2Status.discard)
             return False
         controller = self._controller
         try:
-            out = controller.step(current_time, step_size, x,
-                                  reference=self._external_reference())
+            sample = controller.advance(current_time, step_size, self._state_input(),
+                                        reference=self._external_reference())
         except (ValueError, FloatingPointError, ZeroDivisionError) as exc:
             # refused sample (bad h, non-finite control): the controller kept its state
             return self._discard_step(current_time, step_size, exc)
-        self._outputs = self._output_list(out, controller.ise, None)
+        self._outputs = self._output_list(sample, controller.ise_values, None)
         return True
 
     # ------------------------------------------------------------------ FMU state

@@ -36,7 +36,7 @@ import pythonfmu
 from pythonfmu import Fmi2Slave
 from pythonfmu._version import __version__ as PYTHONFMU_VERSION
 from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
-from pythonfmu.variables import Boolean, Integer, Real
+from pythonfmu.variables import Boolean, Integer, Real, ScalarVariable
 
 __all__ = [
     "UNIT_DEFINITIONS",
@@ -260,6 +260,12 @@ class ProjectSlave(Fmi2Slave):
         # value reference -> getter/setter of each Real, for the per-step get_real/set_real
         self._real_getters: dict[int, Callable] = {}
         self._real_setters: dict[int, Callable] = {}
+        # value reference -> position in self._outputs, and -> name for the inputs
+        self._output_index: dict[int, int] = {}
+        self._input_names: dict[int, str] = {}
+        # inputs that hold a non-finite value: kept up to date by set_real, which checks
+        # only the values just set, so that a doStep needs no check of its own
+        self._nonfinite_inputs: set[str] = set()
 
     # ------------------------------------------------------------------ identity
     def _check_bundle(self) -> None:
@@ -311,7 +317,8 @@ class ProjectSlave(Fmi2Slave):
         sys.path[:] = kept
 
     # ------------------------------------------------------------------ variables
-    def _declare(self, spec: VariableSpec, *, getter: Callable, setter: Callable | None) -> None:
+    def _declare(self, spec: VariableSpec, *, getter: Callable, setter: Callable | None) -> ScalarVariable:
+        """Register the variable of `spec` with its getter and setter; return it."""
         kwargs = dict(
             causality=_CAUSALITY[spec.causality],
             variability=_VARIABILITY[spec.effective_variability],
@@ -337,6 +344,7 @@ class ProjectSlave(Fmi2Slave):
         if spec.kind == "Real":
             self._real_getters[variable.value_reference] = variable.getter
             self._real_setters[variable.value_reference] = variable.setter
+        return variable
 
     def _declare_variables(self, *, parameters, defaults: dict, inputs, outputs) -> None:
         """Declare parameters (with their defaults), inputs (starting at 0) and outputs.
@@ -352,10 +360,11 @@ class ProjectSlave(Fmi2Slave):
             self._declare_attribute(spec, _CONVERTERS[spec.kind])
         for spec in inputs:
             setattr(self, "_v_" + spec.name, 0.0)
-            self._declare_attribute(spec, float)
+            self._input_names[self._declare_attribute(spec, float).value_reference] = spec.name
         self._outputs: list | None = None
         for index, spec in enumerate(outputs):
-            self._declare(spec, getter=self._output_getter(index), setter=None)
+            self._output_index[self._declare(spec, getter=self._output_getter(index),
+                                             setter=None).value_reference] = index
 
     def _parameter_values(self) -> dict:
         """FMI parameter name -> current value."""
@@ -375,6 +384,7 @@ class ProjectSlave(Fmi2Slave):
         """Undo `_common_state`."""
         for name, value in {**state["parameters"], **state["inputs"]}.items():
             setattr(self, "_v_" + name, value)
+        self._nonfinite_inputs = {name for name, value in state["inputs"].items() if not math.isfinite(value)}
         self._start_time = state["start_time"]
         self._time = state["time"]
         self._initialized = state["initialized"]
@@ -396,17 +406,17 @@ class ProjectSlave(Fmi2Slave):
         points (an energy, parameter norms) are computed then, not in every doStep."""
         raise NotImplementedError
 
-    def _declare_attribute(self, spec: VariableSpec, convert: Callable) -> None:
+    def _declare_attribute(self, spec: VariableSpec, convert: Callable) -> ScalarVariable:
         """Declare a parameter or input stored as the attribute of the same FMI name."""
-        name = spec.name
+        attribute = "_v_" + spec.name
 
         def getter():
-            return getattr(self, "_v_" + name)
+            return getattr(self, attribute)
 
         def setter(value):
-            setattr(self, "_v_" + name, convert(value))
+            setattr(self, attribute, convert(value))
 
-        self._declare(spec, getter=getter, setter=setter)
+        return self._declare(spec, getter=getter, setter=setter)
 
     def _refuse_output(self, name: str) -> Callable:
         def setter(value):
@@ -444,14 +454,31 @@ class ProjectSlave(Fmi2Slave):
                  f"{type(exc).__name__}: {exc}", Fmi2Status.discard)
         return False
 
-    def _check_finite_inputs(self, names, values, time: float) -> str | None:
-        """Message naming the first non-finite input among `values` (named by `names`), or None."""
-        if all(map(math.isfinite, values)):  # the per-step path: no Python-level loop
+    def _nonfinite_input_problem(self, names, time: float) -> str | None:
+        """Message naming the first of the inputs `names` that holds a non-finite value, or None.
+
+        Reads the set that `set_real` keeps: the per-step path costs one test of an
+        empty set.
+        """
+        if not self._nonfinite_inputs:
             return None
-        for name, value in zip(names, values):
-            if not math.isfinite(value):
+        for name in names:
+            if name in self._nonfinite_inputs:
+                value = getattr(self, "_v_" + name)
                 return f"input {name} = {value!r} is not finite at t = {time:.9g} s; step discarded"
         return None
+
+    def _track_nonfinite_inputs(self, vrs, values) -> None:
+        """Update the set of non-finite inputs for the values just set (parameters are not inputs)."""
+        names = self._input_names
+        for vr, value in zip(vrs, values):
+            name = names.get(vr)
+            if name is None:
+                continue
+            if math.isfinite(value):
+                self._nonfinite_inputs.discard(name)
+            else:
+                self._nonfinite_inputs.add(name)
 
     # ------------------------------------------------------------------ FMI callbacks
     @_fmi_boundary("fmi2SetupExperiment")
@@ -489,7 +516,18 @@ class ProjectSlave(Fmi2Slave):
 
     @_fmi_boundary("fmi2GetReal")
     def get_real(self, vrs):
-        # the per-step path: pythonfmu's own version type-checks every variable on every call
+        # the per-step path: outputs straight from the list the last step filled;
+        # pythonfmu's own version type-checks every variable on every call
+        outputs = self._outputs
+        if outputs is not None:
+            index = self._output_index
+            try:
+                values = [outputs[index[vr]] for vr in vrs]
+            except KeyError:
+                pass  # not only outputs: the general path below
+            else:
+                if None not in values:
+                    return values
         getters = self._real_getters
         try:
             return [float(getters[vr]()) for vr in vrs]
@@ -516,6 +554,9 @@ class ProjectSlave(Fmi2Slave):
                 setters[vr](value)
         except KeyError:
             return super().set_real(vrs, values)  # raises pythonfmu's TypeError for a non-Real
+        # the NaN check of the values just set; a finite value may also clear an input
+        if self._nonfinite_inputs or not all(map(math.isfinite, values)):
+            self._track_nonfinite_inputs(vrs, values)
         return None
 
     @_fmi_boundary("fmi2SetInteger")

@@ -641,6 +641,7 @@ class PendulumStepper:
         self._checked_h: float | None = None
         self._n_sub = 1
         self._dt = 0.0
+        self._before: tuple | None = None  # what undo_step restores
 
     @property
     def x(self) -> np.ndarray:
@@ -746,12 +747,30 @@ class PendulumStepper:
         # the sum is the cheap test; an overflow of finite values is told apart element-wise
         if not math.isfinite(sum(new_state)) and not all(map(math.isfinite, new_state)):
             return self._fail(f"non-finite state at t = {t_start + h!r} (step from t = {t_start!r})")
+        self._before = (self._state, self.t, self.n_steps, self.n_rhs, self.n_calls)
         self._state = new_state
         self.t = t_start + h
         self.n_steps += n_steps
         self.n_rhs += n_rhs
         self.n_calls += 1
         return new_state
+
+    def undo_step(self) -> None:
+        """Return to the state, time and counters before the last successful step.
+
+        One level only: a host that refuses a step's result (an FMU discarding a step
+        that diverged) calls this instead of saving a full `get_state` before every step.
+
+        Raises
+        ------
+        RuntimeError
+            If there is no step to undo (none since construction, `set_state` or the
+            last undo).
+        """
+        if self._before is None:
+            raise RuntimeError("no step to undo since construction, set_state or the last undo_step")
+        self._state, self.t, self.n_steps, self.n_rhs, self.n_calls = self._before
+        self._before = None
 
     def _fail(self, message: str):
         self.status = "failed"
@@ -827,6 +846,7 @@ class PendulumStepper:
                 raise ValueError(f"state[{key!r}] must be an int >= 0, got {value!r}")
             counters[key] = value
         self._state = x
+        self._before = None
         self.t = t
         self.status = state["status"]
         self.message = str(state["message"])

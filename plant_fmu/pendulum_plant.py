@@ -113,8 +113,8 @@ class PendulumPlant(ProjectSlave):
 
     # ------------------------------------------------------------------ outputs
     def _fill_derived_outputs(self, outputs: list) -> None:
-        # the energy costs as much as a quarter of an RK4 step
-        outputs[-1] = float(self._model.energy(self._stepper.x))
+        # computed when read: the energy costs a third of an RK4 substep
+        outputs[-1] = self._model.scalar_energy(*outputs[:4])
 
     def _initial_state(self) -> list[float]:
         return [getattr(self, f"_v_{name}_0") for name in STATE_NAMES]
@@ -144,8 +144,8 @@ class PendulumPlant(ProjectSlave):
         return self._preview
 
     def _publish(self) -> None:
-        x = self._stepper.x
-        self._outputs = [float(value) for value in x] + [None]  # energy: _fill_derived_outputs
+        x = self._stepper.x.tolist()
+        self._outputs = x + [None]  # energy: _fill_derived_outputs
 
     # ------------------------------------------------------------------ initialisation
     def _initialize(self) -> None:
@@ -183,32 +183,31 @@ class PendulumPlant(ProjectSlave):
     # ------------------------------------------------------------------ stepping
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
-        u1, u2 = self._v_u1, self._v_u2
-        problem = self._check_finite_inputs(_INPUT_NAMES, (u1, u2), current_time)
+        # set_real checked the inputs when they were set
+        problem = self._nonfinite_input_problem(_INPUT_NAMES, current_time)
         if problem is not None:
             self.log(problem, Fmi2Status.discard)
             return False
         stepper = self._stepper
-        before = stepper.get_state()
         try:
-            x = stepper.step((u1, u2), step_size, t=current_time)
+            x = stepper.advance(self._v_u1, self._v_u2, step_size, current_time)
         except (ValueError, FloatingPointError, RuntimeError) as exc:
             # refused or failed step (bad h, non-finite result, earlier failure): the
             # stepper kept the state before the call
             return self._discard_step(current_time, step_size, exc)
         limit = self._v_divergence_limit
         if abs(x[0]) > limit or abs(x[2]) > limit:
-            stepper.set_state(before)
+            stepper.undo_step()
             self.log(
                 f"fmi2DoStep at t = {step_time_text(current_time, step_size)} s, h = {step_size!r} s "
-                f"discarded: the pendulum diverged to q1 = {float(x[0]):.4g} rad, q2 = {float(x[2]):.4g} "
+                f"discarded: the pendulum diverged to q1 = {x[0]:.4g} rad, q2 = {x[2]:.4g} "
                 f"rad at t = {step_time_text(current_time + step_size, step_size)} s, beyond "
                 f"divergence_limit = {limit:.6g} rad; "
                 "the state stays that at the start of the step",
                 Fmi2Status.discard,
             )
             return False
-        self._publish()
+        self._outputs = [x[0], x[1], x[2], x[3], None]  # energy: _fill_derived_outputs
         return True
 
     # ------------------------------------------------------------------ FMU state
