@@ -540,3 +540,42 @@ def test_instantiate_free_cycles_do_not_leak(extracted):
         cycle("RNFCController")
     growth = rss_mb() - start
     assert growth < 4.0, f"RSS grew by {growth:.1f} MB over 200 instantiate/free cycles of each FMU"
+
+
+def test_a_non_finite_input_set_back_to_finite_steps_again(extracted):
+    # set_real keeps the set of non-finite inputs; a finite value must clear its entry
+    instance = make(extracted, "PendulumPlant")
+    instance.initialize()
+    instance.set({"u1": float("nan")})
+    assert "discard" in _step_failure(instance, 0.0, 0.01)
+    instance.set({"u1": 0.5})
+    instance.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.01)
+    assert not np.array_equal(instance.get(PLANT_OUTPUTS[:4]), [0.2, 0.0, 0.2, 0.0])
+    instance.free()
+
+
+def test_unused_external_reference_inputs_do_not_refuse_steps(extracted):
+    instance = make(extracted, "RNFCController")
+    instance.initialize()  # external_reference = false: the *_in inputs are not read
+    instance.set({"ddqd2_in": float("nan"), "q1": 0.2, "q2": 0.2})
+    instance.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.01)
+    assert np.isfinite(instance.get(["u1", "u2"])).all()
+    instance.set({"q2": float("inf")})  # a used input still refuses the step
+    assert "discard" in _step_failure(instance, 0.01, 0.01)
+    assert "input q2 = inf is not finite at t = 0.01" in instance.log_text()
+    instance.free()
+
+
+def test_outputs_read_alone_or_mixed_with_inputs_agree(extracted):
+    # get_real reads outputs straight from the step's list, and anything else through getters
+    instance = make(extracted, "RNFCController")
+    instance.initialize()
+    instance.set({"q1": 0.1, "dq1": -0.2, "q2": 0.05, "dq2": 0.3})
+    instance.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+    names = ["u1", "u2", "qd1", "e2", "ise1", "ur2", "phi_norm", "g_hat_margin"]
+    alone = instance.get(names)
+    mixed = instance.get(["q1"] + names + ["dq2"])
+    np.testing.assert_array_equal(mixed[1:-1], alone)
+    np.testing.assert_array_equal(mixed[[0, -1]], [0.1, 0.3])
+    assert alone[-1] > 0.0 and alone[-2] >= 0.0  # the derived outputs were filled in
+    instance.free()

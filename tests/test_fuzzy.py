@@ -127,3 +127,32 @@ def test_rule_table_omitted_inputs_match_any_set_and_later_rules_override():
 def test_rule_table_rejects_bad_rules(rule, fragment):
     with pytest.raises(ValueError, match=fragment):
         RuleTable(_two_input_grid(), [rule])
+
+
+@pytest.mark.parametrize("grid", [
+    GaussianGrid.paper(),
+    GaussianGrid.evenly_spaced(n_inputs=6, count=3, span=0.4, width=0.5),  # paired, then chained
+    GaussianGrid.evenly_spaced(n_inputs=2, count=4, span=1.0, width=0.2),  # one paired stage
+    GaussianGrid(centres=((0.0, 1.0), (0.0, 1.0, 2.0), (0.5,)), widths=((1.0, 1.0), (1.0, 1.0, 1.0), (0.3,))),
+    GaussianGrid.evenly_spaced(n_inputs=1, count=4, span=1.0, width=0.2),
+])
+def test_matching_degrees_over_their_total_are_the_basis(grid):
+    basis = FuzzyBasis(grid)
+    rng = np.random.default_rng(3)
+    degrees = np.empty(basis.n_rules)
+    for _ in range(20):
+        x = rng.normal(scale=0.6, size=grid.n_inputs)
+        total = basis.matching_degrees(list(x), degrees)
+        assert degrees.max() <= 1.0 and degrees.min() >= 0.0
+        assert total == pytest.approx(degrees.sum(), rel=1e-13)
+        np.testing.assert_allclose(degrees / total, basis.product_form(x), rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(basis.evaluate(x), basis.product_form(x), rtol=1e-12, atol=1e-300)
+
+
+def test_matching_degrees_fall_back_to_the_rescaled_basis_on_underflow():
+    basis = FuzzyBasis(GaussianGrid.evenly_spaced(n_inputs=4, count=5, span=0.4, width=0.01))
+    degrees = np.empty(basis.n_rules)
+    x = [3.0, -3.0, 3.0, 3.0]  # every membership underflows to 0
+    assert basis.matching_degrees(x, degrees) == 1.0
+    assert degrees.sum() == pytest.approx(1.0)
+    assert degrees.argmax() == np.ravel_multi_index((4, 0, 4, 4), basis.counts)

@@ -443,3 +443,68 @@ def test_a_step_needing_too_many_substeps_is_refused_not_run():
         stepper.step((0.0, 0.0), 1e-3 * MAX_RK4_SUBSTEPS * 1.5)
     assert stepper.status == "running" and stepper.t == 0.0  # nothing happened
     stepper.step((0.0, 0.0), 1e-3)
+
+
+@pytest.mark.parametrize("settings", [StepperSettings(), StepperSettings(max_substep=2e-4),
+                                      StepperSettings(method="adaptive")])
+def test_advance_on_floats_is_step(settings):
+    model = PendulumModel(PendulumParameters(disturbance=True))
+    a = PendulumStepper(model, [0.2, 0.1, -0.1, 0.0], settings=settings)
+    b = PendulumStepper(model, [0.2, 0.1, -0.1, 0.0], settings=settings)
+    # h changes between steps: the substep plan kept for one h must not leak into another
+    for k, h in enumerate((5e-4, 1e-3, 5e-4, 3e-3, 5e-4)):
+        u = (math.sin(k), -0.5 * k)
+        state = a.advance(u[0], u[1], h, 0.01 * k)
+        np.testing.assert_array_equal(b.step(np.array(u), h, t=0.01 * k), state)
+        assert type(state) is tuple and all(type(v) is float for v in state)
+    assert a.get_state() == b.get_state()
+
+
+def test_scalar_rk4_is_the_classical_scheme_on_scalar_rhs():
+    model = PendulumModel(PendulumParameters(disturbance=True))
+    rhs = model.scalar_rhs
+    t, dt, y, u = 0.3, 1e-3, (0.2, -0.4, 0.1, 0.3), (1.5, -2.0)
+    expected = y
+    for j in range(3):
+        ts = t + j * dt
+        k1 = rhs(ts, *expected, *u)
+        k2 = rhs(ts + dt / 2, *(yi + dt / 2 * ki for yi, ki in zip(expected, k1)), *u)
+        k3 = rhs(ts + dt / 2, *(yi + dt / 2 * ki for yi, ki in zip(expected, k2)), *u)
+        k4 = rhs(ts + dt, *(yi + dt * ki for yi, ki in zip(expected, k3)), *u)
+        expected = tuple(yi + dt / 6 * (a + 2 * (b + c) + d) for yi, a, b, c, d in zip(expected, k1, k2, k3, k4))
+    np.testing.assert_allclose(model.scalar_rk4(t, dt, 3, *y, *u), expected, rtol=1e-14, atol=1e-16)
+
+
+def test_undo_step_returns_to_the_state_before_the_last_step():
+    stepper = PendulumStepper(PendulumModel(), [0.2, 0.0, 0.2, 0.0])
+    stepper.advance(1.0, 0.0, 1e-3, 0.0)
+    before = stepper.get_state()
+    stepper.advance(5.0, -3.0, 1e-3)
+    assert stepper.get_state() != before
+    stepper.undo_step()
+    assert stepper.get_state() == before
+    with pytest.raises(RuntimeError, match="no step to undo"):
+        stepper.undo_step()
+    stepper.set_state(before)
+    with pytest.raises(RuntimeError, match="no step to undo"):
+        stepper.undo_step()
+
+
+def test_advance_checks_like_step():
+    stepper = PendulumStepper(PendulumModel(), [0.2, 0.0, 0.2, 0.0])
+    with pytest.raises(ValueError, match="u must be finite"):
+        stepper.advance(math.nan, 0.0, 1e-3)
+    with pytest.raises(ValueError, match="h must be finite"):
+        stepper.advance(0.0, 0.0, math.nan)
+    with pytest.raises(ValueError, match="h must be > 0"):
+        stepper.advance(0.0, 0.0, -1e-3)
+    with pytest.raises(ValueError, match="t must be finite"):
+        stepper.advance(0.0, 0.0, 1e-3, math.inf)
+    assert stepper.n_calls == 0
+
+
+def test_scalar_energy_is_energy():
+    model = PendulumModel()
+    rng = np.random.default_rng(5)
+    for x in rng.normal(scale=0.8, size=(50, 4)):
+        assert model.scalar_energy(*x) == pytest.approx(model.energy(x), rel=1e-13, abs=1e-15)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fmu_src.reference import ReferenceTrajectory, Sinusoid
-from fmu_src.rnfc import (RNFCController, RNFCParameters, decoupled_indirect_control,
+from fmu_src.rnfc import (RNFCController, RNFCParameters, decoupled_indirect_control, sample_layout,
                           reference_model_matrices, solve_riccati_like, validate_rnfc_parameters)
 
 PAPER_BLOCK = np.array([[15.0, 5.0], [5.0, 5.0]])
@@ -400,3 +400,90 @@ def test_finite_inputs_whose_sum_overflows_are_not_called_non_finite():
             controller.step(0.0, 1e-3, np.array([1.7e308, 1.7e308, 0.0, 0.0]))
     with pytest.raises(ValueError, match="x: must be finite"):
         controller.step(0.0, 1e-3, np.array([np.nan, 0.0, 0.0, 0.0]))
+
+
+def test_advance_returns_the_values_of_step_as_floats():
+    a, rng = _random_controller(13)
+    b, _ = _random_controller(13)
+    layout = sample_layout(2)
+    for k in range(5):
+        x = rng.normal(scale=0.3, size=4)
+        preview = a.control_sample(k * 1e-3, list(x))
+        np.testing.assert_array_equal(np.array(preview[layout["u"]]), b.control(k * 1e-3, x).u)
+        sample = a.advance(k * 1e-3, 1e-3, list(x))
+        out = b.step(k * 1e-3, 1e-3, x)
+        assert sample == preview and all(type(value) is float for value in sample)
+        for name, part in layout.items():
+            np.testing.assert_array_equal(np.array(sample[part]), getattr(out, name).ravel(), err_msg=name)
+    np.testing.assert_array_equal(a.pack_parameters(), b.pack_parameters())
+    assert a.ise_values == tuple(b.ise) and a.ise_values[0] > 0.0
+
+
+class _AlwaysProjected(RNFCController):
+    """Projects exactly after every step, as the controller did before the bookkeeping."""
+
+    def advance(self, t, h, x, *, reference=None):
+        self._invalidate_projection()
+        return super().advance(t, h, x, reference=reference)
+
+
+class _CountingProjections(RNFCController):
+    exact = 0
+
+    def _project_box(self):
+        self.exact += 1
+        super()._project_box()
+
+
+@pytest.mark.parametrize("setting", ["huge updates", "paper"])
+def test_skipped_projections_are_exactly_those_that_would_change_nothing(setting):
+    if setting == "huge updates":  # the sets' bounds are hit often (see the test above)
+        params = RNFCParameters(gamma=50.0, alpha=50.0, beta=50.0, phi_max=20.0, theta_max=30.0,
+                                g_min=0.2, g_max=5.0, w_offdiag_max=0.15)
+        scale, h, steps = 1.5, 0.01, 300
+    else:  # near the paper's targets, with the internal reference
+        params, scale, h, steps = RNFCParameters(), 0.05, 5e-4, 300
+    skipping, always = _CountingProjections(params), _AlwaysProjected(params)
+    rng = np.random.default_rng(14)
+    for k in range(steps):
+        x = rng.normal(scale=scale, size=4)
+        reference = tuple(rng.normal(scale=20.0 * scale, size=2) for _ in range(3)) if setting != "paper" else None
+        a = skipping.advance(k * h, h, x, reference=reference)
+        b = always.advance(k * h, h, x, reference=reference)
+        assert a == b
+    np.testing.assert_array_equal(skipping.pack_parameters(), always.pack_parameters())
+    if setting == "paper":
+        assert skipping.exact < steps / 10  # the bookkeeping really skipped projections
+    else:
+        assert np.abs(skipping.w[0, 1]).max() == pytest.approx(0.15)  # and the box was reached
+
+
+def test_parameter_views_are_read_only_and_setters_are_projected_at_the_next_step():
+    controller = RNFCController(RNFCParameters(theta_max=1.0))
+    with pytest.raises(ValueError, match="read-only"):
+        controller.theta[0, 0] = 5.0
+    controller.step(0.0, 1e-3, np.zeros(4))  # the bookkeeping now knows the sets' slack
+    theta = np.zeros((2, controller.n_rules))
+    theta[0, 0] = 5.0  # outside the ball of (22)
+    controller.theta = theta
+    controller.step(1e-3, 1e-3, np.zeros(4))
+    assert np.linalg.norm(controller.theta[0]) <= 1.0 * (1 + 1e-12)
+    vector = controller.pack_parameters()
+    layout = controller.layout
+    vector[layout.phi] = 100.0  # rows of norm 2500, outside the balls of (21)
+    w = vector[layout.w].reshape(2, 2, -1)
+    w[0, 0], w[0, 1] = 150.0, 0.06  # beyond g_max and w_offdiag_max, G_hat still invertible
+    vector[layout.w] = w.ravel()
+    controller.unpack_parameters(vector)
+    controller.step(2e-3, 1e-3, np.zeros(4))
+    assert controller.w[0, 0].max() == controller.params.g_max and controller.w[0, 1].max() == 0.05
+    assert np.linalg.norm(controller.phi, axis=1).max() <= 1000.0 * (1 + 1e-12)
+
+
+def test_set_state_refuses_a_malformed_last_x():
+    controller = RNFCController()
+    controller.step(0.0, 1e-3, np.zeros(4))
+    state = controller.get_state()
+    state["last_x"] = [0.0, float("nan"), 0.0, 0.0]
+    with pytest.raises(ValueError, match="last_x"):
+        RNFCController().set_state(state)
