@@ -5,11 +5,14 @@ Run:  python bench/bench_adapters.py [--steps 4000] [--repeats 5]
 Steps the paper's loop (Gauss-Seidel, controller then plant, h = 0.5 ms) three ways,
 interleaved in one process, best of ``--repeats``:
 
-* ``fmu_src``: the plain-Python models, as the monolithic loop does;
+* ``fmu_src``: the plain-Python models through their per-step calls (``advance``), as
+  the monolithic loop and the adapters call them;
 * ``adapters in process``: the two pythonfmu slave classes (source tree, no FMI binary),
   driven through their ``set_real`` / ``do_step`` / ``get_real`` methods exactly as the
   pythonfmu C wrapper calls them, once per FMU per step;
-* the difference is the adapters' own cost (argument checks, conversions, outputs).
+* the difference is the adapters' own cost (argument checks, conversions, outputs);
+* ``adapters in process, models stubbed``: the same with the two model calls of a step
+  returning a fixed result: the adapters' cost by itself.
 
 What is left between this and ``bench/bench_master.py --paper`` is the FMI boundary:
 the pythonfmu C wrapper, ctypes and the master.
@@ -17,6 +20,7 @@ the pythonfmu C wrapper, ctypes and the master.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import numpy as np
@@ -33,11 +37,12 @@ STATES = ("q1", "dq1", "q2", "dq2")
 def time_models(steps: int) -> float:
     controller = RNFCController()
     plant = PendulumStepper(PendulumModel(), np.array([0.2, 0.0, 0.2, 0.0]))
+    x = tuple(plant.x.tolist())
     start = time.perf_counter()
-    for k in range(steps):
+    for k in range(steps):  # the per-step calls the adapters make
         t = k * H
-        out = controller.step(t, H, plant.x)
-        plant.step(out.u, H, t=t)
+        sample = controller.advance(t, H, x)
+        x = plant.advance(sample[0], sample[1], H, t)
     return (time.perf_counter() - start) / steps
 
 
@@ -66,15 +71,36 @@ def time_adapters(steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
+@contextlib.contextmanager
+def models_stubbed():
+    """The adapters' model calls (RNFCController.advance, PendulumStepper.advance) return a fixed result."""
+    sample = RNFCController().control_sample(0.0, [0.2, 0.0, 0.2, 0.0])
+    state = (0.2, 0.0, 0.2, 0.0)
+    saved = RNFCController.advance, PendulumStepper.advance
+    RNFCController.advance = lambda self, t, h, x, reference=None: sample
+    PendulumStepper.advance = lambda self, u1, u2, h, t=None: state
+    try:
+        yield
+    finally:
+        RNFCController.advance, PendulumStepper.advance = saved
+
+
+def time_adapters_stubbed(steps: int) -> float:
+    with models_stubbed():
+        return time_adapters(steps)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    best = {"fmu_src": float("inf"), "adapters in process": float("inf")}
+    paths = {"fmu_src": time_models, "adapters in process": time_adapters,
+             "adapters in process, models stubbed": time_adapters_stubbed}
+    best = dict.fromkeys(paths, float("inf"))
     for _ in range(args.repeats):
-        best["fmu_src"] = min(best["fmu_src"], time_models(args.steps))
-        best["adapters in process"] = min(best["adapters in process"], time_adapters(args.steps))
+        for name, measure in paths.items():
+            best[name] = min(best[name], measure(args.steps))
     print(f"# paper loop, h = {H} s, {args.steps} steps, best of {args.repeats}")
     print("| path | per base step (us) | ratio to fmu_src |")
     print("|---|---:|---:|")

@@ -13,13 +13,18 @@ import argparse
 import cProfile
 import io
 import pstats
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from fmu_src.pendulum import PendulumModel, PendulumParameters, PendulumStepper, StepperSettings
 from fmu_src.reference import ReferenceTrajectory
 from fmu_src.rnfc import RNFCController, RNFCParameters
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_controller import trim_paths  # noqa: E402
 
 H = 5e-4
 
@@ -30,12 +35,14 @@ def _loop(mf_count: int, steps: int):
     controller = RNFCController(RNFCParameters(mf_count=mf_count), reference=ReferenceTrajectory.paper())
     plant_time = ctrl_time = 0.0
     clock = time.perf_counter
+    x = tuple(plant.x.tolist())
+    # the per-step calls of fmu_src.closed_loop and of the FMUs: floats in, floats out
     for k in range(steps):
         t = k * H
         t_a = clock()
-        out = controller.step(t, H, plant.x)
+        sample = controller.advance(t, H, x)
         t_b = clock()
-        plant.step(out.u, H, t=t)
+        x = plant.advance(sample[0], sample[1], H, t)
         t_c = clock()
         ctrl_time += t_b - t_a
         plant_time += t_c - t_b
@@ -66,7 +73,7 @@ def main() -> None:
         profiler.disable()
         stream = io.StringIO()
         pstats.Stats(profiler, stream=stream).sort_stats("tottime").print_stats(15)
-        print("\n```\n" + stream.getvalue().strip() + "\n```")
+        print("\n```\n" + trim_paths(stream.getvalue()).strip() + "\n```")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,14 @@
-"""Cost of one RNFC controller step (fmu_src.rnfc.RNFCController.step) against the rule count.
+"""Cost of one RNFC controller step (fmu_src.rnfc.RNFCController.advance) against the rule count.
 
-Usage::
+Usage (from the repository root, venv active)::
 
-    /work/venv/bin/python bench/bench_controller.py [--steps 4000] [--repeat 5] [--markdown FILE]
+    python bench/bench_controller.py [--steps 4000] [--repeat 5] [--markdown FILE]
 
-Times ``step(t, h, x)`` along a short closed-loop-like state sequence for
-3^4, 5^4, 7^4 and 9^4 rules (best of ``--repeat``), the basis evaluation and
-``control`` alone, and prints a cProfile of the 625-rule step.
+Times ``advance(t, h, x)`` (the per-step call of the closed loop and of the controller
+FMU; ``step`` adds the arrays of a ControlOutput) along a short closed-loop-like state
+sequence for 3^4, 5^4, 7^4 and 9^4 rules (best of ``--repeat``), the basis
+(``matching_degrees``) and ``control_sample`` alone, and prints a cProfile of the
+625-rule step.
 """
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ import argparse
 import cProfile
 import io
 import pstats
+import re
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +31,12 @@ H = 5e-4
 def _states(steps: int) -> np.ndarray:
     t = H * np.arange(steps)
     return np.column_stack([0.2 * np.cos(t), -0.2 * np.sin(t), 0.2 * np.cos(1.3 * t), -0.26 * np.sin(1.3 * t)])
+
+
+def trim_paths(text: str) -> str:
+    """Profiler output with file names relative to the repository or to site-packages."""
+    root = str(Path(__file__).resolve().parent.parent) + "/"
+    return re.sub(r"\S*site-packages/", "site-packages/", text.replace(root, ""))
 
 
 def _best_per_call(fn, steps: int, repeat: int) -> float:
@@ -43,17 +53,17 @@ def measure(count: int, steps: int, repeat: int) -> dict[str, float]:
     controller = RNFCController(RNFCParameters(mf_count=count))
     xi = np.empty(controller.n_rules)
 
-    def run_steps():
+    def run_steps():  # the per-step call of the closed loop and the controller FMU
         for k in range(steps):
-            controller.step(k * H, H, xs[k])
+            controller.advance(k * H, H, xs[k])
 
     def run_control():
         for k in range(steps):
-            controller.control(k * H, xs[k])
+            controller.control_sample(k * H, xs[k])
 
-    def run_basis():
+    def run_basis():  # what the controller calls: the degrees and their sum
         for k in range(steps):
-            controller.basis.evaluate(xs[k], out=xi)
+            controller.basis.matching_degrees(xs[k], xi)
 
     return {"rules": controller.n_rules,
             "step_us": _best_per_call(run_steps, steps, repeat),
@@ -67,11 +77,11 @@ def profile_625(steps: int) -> str:
     profiler = cProfile.Profile()
     profiler.enable()
     for k in range(steps):
-        controller.step(k * H, H, xs[k])
+        controller.advance(k * H, H, xs[k])
     profiler.disable()
     text = io.StringIO()
     pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(15)
-    return text.getvalue()
+    return trim_paths(text.getvalue())
 
 
 def main() -> None:
