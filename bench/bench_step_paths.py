@@ -178,7 +178,11 @@ def _monolithic() -> float:
 
 def child(fmu_dir: Path, steps: int, what: str) -> dict[str, float]:
     """Measure this interpreter's version once; seconds per base step by path."""
-    if what == "cosim-stubbed":  # stubs patch modules: a process of its own
+    # the co-simulations and the stubs each get a process of their own (stubs patch
+    # modules; a co-simulation should not inherit the state of the other measurements)
+    if what == "cosim":
+        return {"co-simulation": _cosim(fmu_dir, stubbed=False)}
+    if what == "cosim-stubbed":
         return {"co-simulation, models stubbed": _cosim(fmu_dir, stubbed=True)}
     if what == "adapters-stubbed":
         import fmu_src.pendulum
@@ -194,14 +198,14 @@ def child(fmu_dir: Path, steps: int, what: str) -> dict[str, float]:
         times[f"controller {count ** 4}"] = control
         times[f"plant {count ** 4}"] = plant
     times["adapters"] = _adapters(steps)
-    times["co-simulation"] = _cosim(fmu_dir, stubbed=False)
     return times
 
 
 # ------------------------------------------------------------------ driver
-def _build(python: str, out: Path) -> None:
+def _build(python: str, cwd: Path, out: Path) -> None:
+    # in the version's own folder: ``python -c`` imports from the working directory first
     code = f"from cosim.fmus.build import build_fmus; build_fmus({str(out)!r}, force=True)"
-    subprocess.run([python, "-c", code], check=True, capture_output=True)
+    subprocess.run([python, "-c", code], check=True, capture_output=True, cwd=cwd)
 
 
 def _run_child(python: str, cwd: Path, fmu_dir: Path, steps: int, what: str) -> dict[str, float]:
@@ -230,12 +234,12 @@ def main(argv=None) -> int:
     best: dict[str, dict[str, float]] = {"old": {}, "new": {}}
     with tempfile.TemporaryDirectory(prefix="bench-step-paths-") as tmp:
         fmus = {}
-        for name, (python, _) in versions.items():
+        for name, (python, cwd) in versions.items():
             fmus[name] = Path(tmp) / name
-            _build(python, fmus[name])
+            _build(python, cwd, fmus[name])
         for repeat in range(args.repeats):
             order = ("old", "new") if repeat % 2 == 0 else ("new", "old")
-            for what in ("all", "adapters-stubbed", "cosim-stubbed"):
+            for what in ("all", "adapters-stubbed", "cosim", "cosim-stubbed"):
                 for name in order:
                     python, cwd = versions[name]
                     for path, seconds in _run_child(python, cwd, fmus[name], args.steps, what).items():
