@@ -22,7 +22,8 @@ controller then plant, h = 0.5 ms, 625 rules unless said otherwise):
   ``set_real`` / ``do_step`` / ``get_real`` as the pythonfmu C wrapper calls them;
 * ``adapters, models stubbed``: the same with the fmu_src calls of a step replaced by
   stubs that return a fixed result: what the adapters cost by themselves;
-* ``co-simulation``: both FMUs through the master (``cosim.simulate``) over 2 s;
+* ``co-simulation``: both FMUs through the master (``cosim.simulate``) over 2 s (best of 3
+  runs in each child);
 * ``co-simulation, models stubbed``: the same FMUs with the model calls stubbed out inside
   their bundles: the floor of the FMI boundary, pythonfmu and the adapters.
 """
@@ -156,12 +157,14 @@ def _cosim(fmu_dir: Path, *, stubbed: bool) -> float:
                                           "controller": fmu_dir / "RNFCController.fmu"})
     system = system.replace(stop_time=2.0)
     cosim.simulate(system.replace(stop_time=0.05))  # warm-up: extraction, imports
-    start = time.perf_counter()
-    result = cosim.simulate(system)
-    seconds = time.perf_counter() - start
-    if not result.completed:
-        raise RuntimeError(result.error)
-    return seconds / 4000
+    best = math.inf
+    for _ in range(3):  # a process costs more than a run: the best of 3 runs in each
+        start = time.perf_counter()
+        result = cosim.simulate(system)
+        best = min(best, time.perf_counter() - start)
+        if not result.completed:
+            raise RuntimeError(result.error)
+    return best / 4000
 
 
 def _monolithic() -> float:
