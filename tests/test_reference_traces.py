@@ -127,8 +127,12 @@ def _generator_marks(name):
     return [pytest.mark.slow] if case_definition(name).kind == "closed-loop" else []
 
 
-#: regenerated traces must equal the checked-in ones to this (relative; absolute 1e-15); observed: 0
+#: regenerated traces must equal the checked-in ones to 1e-12, relative or absolute (a relative
+#: bound alone fails where a value crosses zero). Observed: 0 before the float step paths of
+#: issue 12; since then at most 2.5e-13 absolute (u_r2 of the closed loops, which reaches 178).
+#: The checked-in files are the older code's: this pin shows the new code keeps its numbers.
 REGENERATION_RTOL = 1e-12
+REGENERATION_ATOL = 1e-12
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=_generator_marks(n)) for n in CASE_NAMES])
@@ -144,7 +148,7 @@ def test_reference_command_regenerates_the_checked_in_trace(name, tmp_path, caps
     assert name in capsys.readouterr().out
     fresh, stored = read_case(tmp_path, name), read_case(REFERENCE_DIR, name)
     assert fresh.options == stored.options
-    method = ToleranceMethod(rtol=REGENERATION_RTOL, atol=1e-15)
+    method = ToleranceMethod(rtol=REGENERATION_RTOL, atol=REGENERATION_ATOL)
     assert fresh.reference.names == stored.reference.names
     report = compare_traces(fresh.reference, stored.reference, method=method)
     assert report.alignment == "same grid"
