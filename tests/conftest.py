@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
@@ -29,3 +30,14 @@ def built_fmus(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("fmus")
     return build_fmus(out, force=True)
+
+
+def pytest_configure(config):
+    """Give the test process (and so its children) Python's own SIGINT handling.
+
+    A shell starts background jobs with SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler; the Ctrl-C tests would then pass or fail by how the suite
+    was started rather than by what the code does.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
