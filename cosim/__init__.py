@@ -11,7 +11,22 @@ try:
 except _metadata.PackageNotFoundError:  # running from a source tree without installing
     __version__ = "0+unknown"
 
-from .master import SystemDescription, SimulationResult, load_system, run_to_directory, simulate  # noqa: E402
-
 __all__ = ["__version__", "SystemDescription", "SimulationResult", "load_system", "simulate",
            "run_to_directory"]
+
+_PUBLIC_API = frozenset(__all__) - {"__version__"}
+
+
+def __getattr__(name: str):
+    # The master (numpy, fmpy) is imported on first use, not with the package: the
+    # command line's entry point then starts without it and can catch a Ctrl-C that
+    # comes while the program is still starting (cosim._entry).
+    if name in _PUBLIC_API:
+        from . import master
+
+        return getattr(master, name)
+    raise AttributeError(f"module 'cosim' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | _PUBLIC_API)

@@ -248,3 +248,37 @@ def test_simulate_prints_nothing_when_logging_is_not_configured(built_fmus, tmp_
     loud = subprocess.run([*args, "configured"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert loud.returncode == 0, loud.stderr
     assert "[DISCARD]" in loud.stderr and "cosim.fmu.plant" in loud.stderr
+
+
+_CTRL_C_WHILE_IMPORTING = """
+import builtins, sys
+real_import = builtins.__import__
+
+def interrupting_import(name, globals=None, locals=None, fromlist=(), level=0):
+    # the Ctrl-C lands while the command line's modules are imported
+    if name in ("cli", "cosim.cli") or (level and name == "cli"):
+        raise KeyboardInterrupt
+    return real_import(name, globals, locals, fromlist, level)
+
+builtins.__import__ = interrupting_import
+from cosim._entry import main
+sys.exit(main())
+"""
+
+
+def test_ctrl_c_while_the_program_starts_is_one_line_and_exit_1(tmp_path):
+    """The console script's entry catches a Ctrl-C during the imports (before any command runs)."""
+    child = subprocess.run([sys.executable, "-c", _CTRL_C_WHILE_IMPORTING], capture_output=True, text=True,
+                           timeout=60, cwd=tmp_path)
+    assert child.returncode == 1, child.stderr
+    assert child.stderr == "rnfc-cosim: interrupted while starting; nothing was run\n"
+
+
+def test_the_package_imports_the_master_only_when_used():
+    """``import cosim`` stays light, so the entry point is in place before numpy and fmpy load."""
+    code = ("import sys, cosim\n"
+            "light = 'numpy' not in sys.modules and 'cosim.master' not in sys.modules\n"
+            "cosim.simulate, cosim.load_system, cosim.SimulationResult\n"
+            "print(light, 'cosim.master' in sys.modules)\n")
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert child.stdout.split() == ["True", "True"]
