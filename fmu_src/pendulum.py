@@ -92,6 +92,24 @@ class PendulumParameters:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not self.g >= 0.0:
             raise ValueError(f"g must be >= 0, got {self.g!r}")
+        # the model's coefficients (PendulumModel) must be finite, non-zero doubles: 1e308 kg
+        # passes the checks above but overflows m1^2 l^2, and 1e-200 m underflows m1 l^2 to 0
+        m0, m1, l, g = float(self.m0), float(self.m1), float(self.l), float(self.g)
+        coefficients = {
+            "m1^2 l^2 / (m0 + m1)": (m1 * m1) * (l * l) / (m0 + m1) if math.isfinite(m0 + m1) else math.inf,
+            "m1 l^2": m1 * (l * l),
+            "m1 l / (m0 + m1)": m1 * l / (m0 + m1) if math.isfinite(m0 + m1) else math.inf,
+        }
+        for formula, value in coefficients.items():
+            if not (math.isfinite(value) and value > 0.0):
+                # blame the value farthest from 1 in SI units: the one that broke the double
+                culprit = max(("m0", m0), ("m1", m1), ("l", l), key=lambda item: abs(math.log10(item[1])))[0]
+                raise ValueError(
+                    f"{culprit}: the model coefficient {formula} = {value!r} must be a finite "
+                    f"number > 0 (got m0 = {self.m0!r} kg, m1 = {self.m1!r} kg, l = {self.l!r} m)")
+        if not math.isfinite(m1 * g * l):
+            raise ValueError(f"g: m1 g l must be finite, got g = {self.g!r} m/s^2 with m1 = "
+                             f"{self.m1!r} kg, l = {self.l!r} m")
 
 
 class PendulumModel:

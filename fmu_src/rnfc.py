@@ -148,6 +148,10 @@ class RNFCParameters:
             raise ValueError("; ".join(problems))
 
 
+#: where x^2 and x^-2 are both finite, normal doubles (parameters that the controller squares)
+_SQUARE_RANGE = (1e-150, 1e150)
+
+
 def validate_rnfc_parameters(params: RNFCParameters, *, m: int = 2) -> list[str]:
     """Problems with ``params`` for a controller of ``m`` outputs, one message per broken rule.
 
@@ -172,6 +176,14 @@ def validate_rnfc_parameters(params: RNFCParameters, *, m: int = 2) -> list[str]
     p = params
     if not p.rho > 0.0:
         problems.append(f"rho: must be > 0, got {p.rho!r}")
+    for name in ("rho", "mf_width", "theta_max", "phi_max"):
+        # the controller uses the square and the inverse square of these: both must be finite
+        value = getattr(p, name)
+        if value > 0.0 and not _SQUARE_RANGE[0] <= value <= _SQUARE_RANGE[1]:
+            problems.append(f"{name}: must lie in [{_SQUARE_RANGE[0]:g}, {_SQUARE_RANGE[1]:g}] so that "
+                            f"{name}^2 and {name}^-2 are finite doubles, got {value!r}")
+    if problems:
+        return problems
     if not 0.0 <= p.lam <= 1.0:
         problems.append(f"lam: lambda of (17) must lie in [0, 1], got {p.lam!r}")
     for name in ("alpha", "beta", "gamma", "q_weight", "mf_span", "mf_width", "phi_max", "theta_max"):

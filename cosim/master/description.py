@@ -15,13 +15,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from .archive import DEFAULT_MAX_EXTRACTED_BYTES, MAX_EXTRACTED_BYTES_KEY
 from .errors import ConfigError, did_you_mean as _did_you_mean
 from .model_info import ModelInfo, VariableInfo, coerce_start as _coerce_start, parse_value, read_model_info
 
 __all__ = [
     "ALGORITHMS", "NUMERIC_TYPES", "InstanceSpec", "Connection", "SystemDescription",
     "validate_experiment", "validate_instances", "validate_connections", "validate_record",
+    "validate_limits", "MAX_BASE_STEPS",
 ]
+
+#: the most base steps a run may have (2**40: about 35 years of 1 ms steps); beyond it the
+#: step counter and t0 + k h lose the exactness the master relies on
+MAX_BASE_STEPS = 2 ** 40
 
 #: the coupling algorithms the master implements
 ALGORITHMS = ("jacobi", "gauss-seidel")
@@ -118,6 +124,8 @@ class SystemDescription:
         Passed to ``fmi2SetupExperiment`` when given.
     source : str or None
         Where the description came from (a file path), for messages.
+    max_extracted_bytes : int
+        The most bytes one FMU may extract to (``[limits] max_extracted_bytes``).
     """
 
     instances: tuple[InstanceSpec, ...]
@@ -132,6 +140,7 @@ class SystemDescription:
     init_max_iterations: int = 20
     tolerance: float | None = None
     source: str | None = None
+    max_extracted_bytes: int = DEFAULT_MAX_EXTRACTED_BYTES
 
     def __post_init__(self):
         self.check()
@@ -139,7 +148,7 @@ class SystemDescription:
     # -- checks -------------------------------------------------------------------------
     def validate(self) -> list[ConfigError]:
         """Every rule this description breaks, as ConfigErrors (empty when valid)."""
-        return (validate_experiment(self) + validate_instances(self)
+        return (validate_experiment(self) + validate_limits(self) + validate_instances(self)
                 + validate_connections(self) + validate_record(self))
 
     def check(self) -> None:
@@ -255,12 +264,10 @@ class SystemDescription:
             here = f"{key}.{qualified_name}"
             var = _resolve_name(self, qualified_name, source=self.source, key=here)
             if not var.settable:
-                raise ConfigError(
-                    f"'{qualified_name}' has causality '{var.causality}' and variability "
-                    f"'{var.variability}'; only parameters and inputs (not constants) take "
-                    "start values", source=self.source, key=here)
+                raise ConfigError(_not_settable(qualified_name, var), source=self.source, key=here)
             try:
-                typed = parse_value(value, var.type) if isinstance(value, str) else _coerce_start(value, var)
+                typed = (parse_value(value, var) if isinstance(value, str) and var.type != "String"
+                         else _coerce_start(value, var))
             except ValueError as exc:
                 raise ConfigError(f"value {value!r} for '{qualified_name}' does not parse as "
                                   f"{var.type}: {exc}", source=self.source, key=here) from None
@@ -276,7 +283,8 @@ class SystemDescription:
         """
         spec = self.instance(instance)
         fmu = Path(path).resolve()
-        model = read_model_info(fmu, source=self.source, key=f"instances.{instance}.fmu")
+        model = read_model_info(fmu, source=self.source, key=f"instances.{instance}.fmu",
+                                max_extracted_bytes=self.max_extracted_bytes)
         changed = dataclasses.replace(spec, fmu=fmu, model=model, slave_class=None, python=None)
         return dataclasses.replace(self, instances=tuple(changed if s.name == instance else s
                                                          for s in self.instances))
@@ -308,6 +316,7 @@ class SystemDescription:
             experiment["tolerance"] = self.tolerance
         return {
             "experiment": experiment,
+            "limits": {"max_extracted_bytes": self.max_extracted_bytes},
             "instances": instances,
             "connections": [{"from": c.source, "to": c.target} for c in self.connections],
             "output": {"variables": list(self.recorded_variables())},
@@ -315,12 +324,32 @@ class SystemDescription:
 
 
 _REPLACEABLE = ("step_size", "stop_time", "start_time", "output_interval", "algorithm", "order",
-                "record", "init_max_iterations", "tolerance", "connections", "instances")
+                "record", "init_max_iterations", "tolerance", "connections", "instances",
+                "max_extracted_bytes")
+
+
+def _not_settable(qualified_name: str, var: VariableInfo) -> str:
+    return (f"'{qualified_name}' has causality '{var.causality}', variability '{var.variability}' "
+            f"and initial '{var.effective_initial}'; FMI 2.0 takes start values only for inputs "
+            "and for non-constant variables with initial 'exact' or 'approx' (parameters, "
+            "and outputs or locals declared so)")
+
+
+def _finite_number(value) -> bool:
+    """A bool-free int or float that is finite as a double (a huge TOML integer is not)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def _multiple_of(span: float, step: float) -> tuple[int, bool]:
     """(number of steps of size `step` that cover `span`, whether they fit exactly)."""
     ratio = span / step
+    if not math.isfinite(ratio):  # validate_experiment refuses such a run; no OverflowError here
+        return 1, False
     nearest = round(ratio)
     if nearest >= 1 and abs(ratio - nearest) <= MULTIPLE_RTOL * max(1.0, abs(ratio)):
         return int(nearest), True
@@ -352,7 +381,7 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
     problems = []
 
     def number(value) -> bool:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return _finite_number(value)
 
     if not number(system.step_size) or system.step_size <= 0:
         problems.append(ConfigError(f"step_size must be a positive number of seconds, got "
@@ -365,6 +394,13 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
         problems.append(ConfigError(f"stop_time must be after start_time ({system.start_time!r} s), "
                                     f"got {system.stop_time!r}", source=src, key="experiment.stop_time"))
     if problems:
+        return problems
+    steps = (system.stop_time - system.start_time) / system.step_size
+    if not steps <= MAX_BASE_STEPS:  # also catches inf from an overflowing span
+        problems.append(ConfigError(
+            f"the run from {system.start_time!r} s to {system.stop_time!r} s in steps of "
+            f"{system.step_size!r} s has {steps:.3g} base steps, more than the {MAX_BASE_STEPS} "
+            "the master counts exactly", source=src, key="experiment.stop_time"))
         return problems
     if system.output_interval is not None:
         if not number(system.output_interval) or system.output_interval <= 0:
@@ -401,6 +437,15 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
     return problems
 
 
+def validate_limits(system: SystemDescription) -> list[ConfigError]:
+    """Problems with the ``[limits]`` table."""
+    limit = system.max_extracted_bytes
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        return [ConfigError(f"max_extracted_bytes must be a positive integer (bytes), got {limit!r}",
+                            source=system.source, key=MAX_EXTRACTED_BYTES_KEY)]
+    return []
+
+
 def validate_instances(system: SystemDescription) -> list[ConfigError]:
     """Problems with instance names, step multiples, start values and variable-step needs."""
     src = system.source
@@ -416,9 +461,17 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
         if (spec.fmu is None) == (spec.slave_class is None):
             problems.append(ConfigError("give exactly one of 'fmu' (a file) and 'python' (module:Class)",
                                         source=src, key=here))
+        size = spec.model.extracted_bytes
+        limit = system.max_extracted_bytes
+        if size is not None and not validate_limits(system) and size > limit:
+            problems.append(ConfigError(
+                f"the FMU '{spec.fmu}' of instance '{spec.name}' extracts to {size} bytes, more "
+                f"than {MAX_EXTRACTED_BYTES_KEY} = {limit}", source=src, key=MAX_EXTRACTED_BYTES_KEY))
         multiple = spec.step_multiple
-        if isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1:
-            problems.append(ConfigError(f"step_multiple must be a positive integer, got {multiple!r}",
+        if (isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1
+                or multiple > MAX_BASE_STEPS):
+            problems.append(ConfigError(f"step_multiple must be a positive integer of at most "
+                                        f"{MAX_BASE_STEPS}, got {multiple!r}",
                                         source=src, key=f"{here}.step_multiple"))
             continue
         for name, value in spec.parameters:
@@ -428,10 +481,8 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
                 problems.append(ConfigError(f"instance '{spec.name}' has no variable '{name}'"
                                             + _did_you_mean(name, spec.model.names), source=src, key=key))
             elif not var.settable:
-                problems.append(ConfigError(
-                    f"'{spec.name}.{name}' has causality '{var.causality}' and variability "
-                    f"'{var.variability}'; only parameters and inputs (not constants) take start "
-                    "values", source=src, key=key))
+                problems.append(ConfigError(_not_settable(f"{spec.name}.{name}", var),
+                                            source=src, key=key))
             else:
                 try:
                     _coerce_start(value, var)

@@ -35,6 +35,27 @@ class ConfigError(CosimError, ValueError):
         super().__init__(f"{where}: {message}" if where else message)
 
 
+class ParameterError(ConfigError):
+    """An FMU refused its configured start values during initialisation (exit status 2).
+
+    The FMU was instantiated, so this is found only at run time, but the cause is the
+    configuration: the message names the instance, the variable and the FMU's rule.
+
+    Parameters
+    ----------
+    instance : str
+        The instance whose FMU refused.
+    function : str
+        The FMI function that failed (``fmi2ExitInitializationMode``, ``fmi2SetReal``, ...).
+    """
+
+    def __init__(self, message: str, *, instance: str, function: str, source: str | None = None,
+                 key: str | None = None):
+        self.instance = instance
+        self.function = function
+        super().__init__(message, source=source, key=key)
+
+
 class UsageError(CosimError, ValueError):
     """A command-line argument is malformed (exit status 2)."""
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import atexit
 import logging
+import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -31,7 +33,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .algorithms import Algorithm, make_algorithm
-from .errors import SimulationError, SimulationTerminated
+from .archive import extract_archive
+from .errors import ConfigError, FMICallError, ParameterError, SimulationError, SimulationTerminated
 from .interrupts import DeferredInterrupts
 from .observers import Observer
 from .slaves import FMUSlave, InProcessSlave, Slave, value_dtype
@@ -158,12 +161,14 @@ class Execution:
         try:
             for spec in self.system.instances:
                 if spec.fmu is not None:
-                    slave: Slave = FMUSlave(spec.name, spec.model, extracted_fmu(spec.fmu, spec.model.sha256))
+                    unzip_dir = extracted_fmu(spec.fmu, spec.model.sha256,
+                                              max_extracted_bytes=self.system.max_extracted_bytes)
+                    slave: Slave = FMUSlave(spec.name, spec.model, unzip_dir, fmu_path=spec.fmu)
                 else:
                     slave = InProcessSlave(spec.name, spec.model, spec.slave_class)
                 self.slaves[spec.name] = slave
                 slave.instantiate()
-        except SimulationError:
+        except (SimulationError, ConfigError):  # ConfigError: the archive or its library path
             self.failed = True
             raise
         except (OSError, ValueError) as exc:
@@ -277,19 +282,19 @@ class Execution:
             for spec in system.instances:
                 self.slaves[spec.name].setup_experiment(
                     start_time=system.start_time, stop_time=stop_time, tolerance=system.tolerance)
+            # FMI 2.0 sec. 4.2.4: a variable with initial="approx" takes its start value only
+            # before fmi2EnterInitializationMode; the others (initial="exact", inputs) after it
+            self._set_start_values(approx=True)
             for spec in system.instances:
                 self.slaves[spec.name].enter_initialization_mode()
-            for spec in system.instances:
-                if spec.parameters:
-                    self.slaves[spec.name].set_start_values(
-                        [(spec.model.variable(name), value) for name, value in spec.parameters])
+            self._set_start_values(approx=False)
             self._propagate_initial_values()
             for rt in self._order:
-                rt.slave.exit_initialization_mode()
+                self._refused_parameters(rt.name, rt.slave.exit_initialization_mode)
             for rt in self._runtimes:
                 if rt.publish is not None:
                     rt.publish()
-        except SimulationError:
+        except (SimulationError, ParameterError):
             self.failed = True
             raise
         self.initialized = True
@@ -297,6 +302,30 @@ class Execution:
             observer.started(columns=self.columns, sample_count=self._planned_samples(), system=system)
         self._notified_start = True
         self._record(0)
+
+    def _set_start_values(self, *, approx: bool) -> None:
+        for spec in self.system.instances:
+            values = [(spec.model.variable(name), value) for name, value in spec.parameters]
+            values = [(var, value) for var, value in values
+                      if (var.effective_initial == "approx") == approx]
+            if values:
+                slave = self.slaves[spec.name]
+                self._refused_parameters(spec.name, lambda: slave.set_start_values(values))
+
+    def _refused_parameters(self, name: str, call: Callable[[], None]) -> None:
+        """Run `call` (start values, or exit initialisation); an FMU's refusal of its
+        parameters becomes a :class:`ParameterError` (exit 2) with one line of text."""
+        slave = self.slaves[name]
+        slave.hold_log()
+        try:
+            call()
+        except FMICallError as exc:
+            refusal = _parameter_refusal(exc, self.system.instance(name), self.system.source)
+            slave.release_log(emit=refusal is None)
+            if refusal is None:
+                raise
+            raise refusal from None
+        slave.release_log()
 
     def _propagate_initial_values(self) -> None:
         previous = None
@@ -437,29 +466,82 @@ def planned_sample_count(system: SystemDescription) -> int:
     return 1 + count // every + (1 if count % every else 0)
 
 
+#: the message our FMUs (fmu_common/fmi_base.py) log when they refuse their parameters
+_REFUSAL = re.compile(r"invalid parameters: (?P<rule>.*)$")
+_SETTERS = ("fmi2SetReal", "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString")
+
+
+def _parameter_refusal(error: FMICallError, spec, source: str | None) -> ParameterError | None:
+    """The configuration error behind `error`, when the FMU refused its start values.
+
+    Two cases: our FMUs log ``invalid parameters: NAME...: rule`` when
+    fmi2ExitInitializationMode checks them; any FMU can refuse a start value in its
+    fmi2SetXXX call.  Anything else (a crash in the model, say) stays a run failure.
+    """
+    rule = None
+    for line in reversed(error.log):
+        match = _REFUSAL.search(line)
+        if match:
+            rule = match.group("rule")
+            break
+    if rule is None and error.function not in _SETTERS:
+        return None
+    configured = [name for name, _ in spec.parameters]
+    if rule is None:
+        names = ", ".join(configured)
+        rule = (f"the FMU refused the start values ({names}) with {error.function} "
+                f"status {error.status}")
+        for line in reversed(error.log):
+            if "[ERROR]" in line or "[FATAL]" in line:
+                rule += f": {line.split(': ', 1)[-1]}"
+                break
+    # the key: the configured parameter the rule names first (our FMUs start with it)
+    positions = {}
+    for name in configured:
+        match = re.search(rf"(?<![\w.]){re.escape(name)}(?!\w)", rule)
+        if match:
+            positions[name] = match.start()
+    first = min(positions, key=positions.get) if positions else None
+    key = f"instances.{spec.name}.parameters" + (f".{first}" if first else "")
+    return ParameterError(f"instance '{spec.name}' refuses its parameters: {rule}",
+                          instance=spec.name, function=error.function, source=source, key=key)
+
+
 _EXTRACTED: dict[tuple[str, str | None], str] = {}
 _EXTRACT_ROOT: list[str] = []
 
 
-def extracted_fmu(path: Path, sha256: str | None) -> str:
+def _remove_extractions(root: str, owner: int) -> None:
+    if os.getpid() == owner:  # a forked child inherits the handlers, not the folder
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -> str:
     """The directory into which the FMU at `path` is extracted, once per process.
 
     Every instance of the same FMU file (same path and hash), in this and in later runs,
     shares one extraction: the FMU's library and, for pythonfmu FMUs, its Python
     modules are loaded once per process, and importers that check where their code
-    was imported from see the same resources folder every time.  The folder is
-    deleted when the process exits.
+    was imported from see the same resources folder every time.  The extraction
+    follows the rules of :mod:`cosim.master.archive` (at most `max_extracted_bytes`).
+
+    The folder is deleted when the process exits: from atexit, and from a
+    multiprocessing finalizer, which a pool worker runs when it exits normally (it does
+    not run atexit handlers when it was forked).
     """
     key = (str(path), sha256)
     directory = _EXTRACTED.get(key)
     if directory is None:
-        from fmpy import extract
-
         if not _EXTRACT_ROOT:
-            _EXTRACT_ROOT.append(tempfile.mkdtemp(prefix="cosim-fmus-"))
-            atexit.register(shutil.rmtree, _EXTRACT_ROOT[0], True)
+            from multiprocessing import util
+
+            root = tempfile.mkdtemp(prefix="cosim-fmus-")
+            _EXTRACT_ROOT.append(root)
+            atexit.register(_remove_extractions, root, os.getpid())
+            util.Finalize(None, _remove_extractions, args=(root, os.getpid()), exitpriority=0)
         target = Path(_EXTRACT_ROOT[0], f"{len(_EXTRACTED)}-{path.stem}")
-        directory = str(extract(str(path), unzipdir=str(target)))
+        extract_archive(path, target, max_extracted_bytes=max_extracted_bytes)
+        directory = str(target)
         _EXTRACTED[key] = directory
     return directory
 

@@ -5,13 +5,16 @@ The file format is documented in docs/toml-format.md.  Every problem is a
 """
 from __future__ import annotations
 
+import errno
 import importlib
 import os
+import stat
 import sys
 from pathlib import Path
 from typing import Any, Mapping
 
 from .description import Connection, InstanceSpec, SystemDescription
+from .archive import DEFAULT_MAX_EXTRACTED_BYTES
 from .errors import ConfigError, did_you_mean as _did_you_mean
 from .model_info import model_info_from_slave_class, read_model_info
 
@@ -22,7 +25,11 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 __all__ = ["load_system", "system_from_dict"]
 
-_TOP_KEYS = ("experiment", "instances", "connections", "output")
+_TOP_KEYS = ("experiment", "limits", "instances", "connections", "output")
+_LIMIT_KEYS = ("max_extracted_bytes",)
+
+#: the largest configuration file read (bytes): a system description is a few kB
+MAX_CONFIG_BYTES = 16 * 2 ** 20
 _EXPERIMENT_KEYS = ("start_time", "stop_time", "step_size", "output_interval", "algorithm",
                     "order", "init_max_iterations", "tolerance")
 _INSTANCE_KEYS = ("fmu", "python", "step_multiple", "parameters")
@@ -30,18 +37,57 @@ _CONNECTION_KEYS = ("from", "to")
 _OUTPUT_KEYS = ("variables",)
 
 def _import_slave_class(spec: str, *, source: str | None, key: str) -> type:
+    """The pythonfmu ``Fmi2Slave`` subclass named by ``module:ClassName``."""
     module_name, sep, class_name = spec.partition(":")
-    if not sep or not module_name or not class_name:
-        raise ConfigError(f"'{spec}' is not of the form 'module:ClassName'", source=source, key=key)
+    if not sep or not module_name or not class_name or "\x00" in spec:
+        raise ConfigError(f"{spec!r} is not of the form 'module:ClassName'", source=source, key=key)
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
-        raise ConfigError(f"cannot import module '{module_name}': {exc}", source=source, key=key) from exc
+        raise ConfigError(f"cannot import module '{module_name}': {exc}", source=source, key=key) from None
+    except Exception as exc:  # the module's own code failed (or the name is malformed)
+        raise ConfigError(f"importing module '{module_name}' failed: {type(exc).__name__}: {exc}",
+                          source=source, key=key) from None
     try:
-        return getattr(module, class_name)
+        slave_class = getattr(module, class_name)
     except AttributeError:
         raise ConfigError(f"module '{module_name}' has no class '{class_name}'"
                           + _did_you_mean(class_name, dir(module)), source=source, key=key) from None
+    from pythonfmu import Fmi2Slave
+
+    if not (isinstance(slave_class, type) and issubclass(slave_class, Fmi2Slave)):
+        raise ConfigError(f"'{spec}' is a {type(slave_class).__name__}, not a pythonfmu slave "
+                          "class (a subclass of pythonfmu.Fmi2Slave)", source=source, key=key)
+    return slave_class
+
+
+def _slave_model_info(slave_class: type, *, spec: str, source: str | None, key: str):
+    try:
+        return model_info_from_slave_class(slave_class)
+    except Exception as exc:  # the class's constructor or its to_xml failed
+        raise ConfigError(f"the slave class '{spec}' cannot be instantiated to read its variables: "
+                          f"{type(exc).__name__}: {exc}", source=source, key=key) from None
+
+
+def _fmu_path(base: Path, raw: str, *, source: str | None, key: str) -> Path:
+    """`raw` relative to `base`, made absolute (symbolic links resolved)."""
+    try:
+        return (base / raw).resolve()
+    except (OSError, ValueError, RuntimeError) as exc:  # NUL byte, symlink loop, overlong name
+        raise ConfigError(f"FMU path {raw!r} cannot be resolved: {_path_reason(exc)}",
+                          source=source, key=key) from None
+
+
+def _path_reason(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.errno == errno.ELOOP:
+        return "too many levels of symbolic links (a loop?)"
+    if isinstance(exc, OSError) and exc.errno == errno.ENAMETOOLONG:
+        return "the path (or one of its names) is too long"
+    if isinstance(exc, RuntimeError):
+        return "symbolic link loop"
+    if isinstance(exc, ValueError):
+        return "it contains a NUL byte" if "null" in str(exc) else str(exc)
+    return getattr(exc, "strerror", None) or str(exc)
 
 
 def _check_keys(table: Mapping[str, Any], allowed: tuple[str, ...], *, source: str | None,
@@ -78,7 +124,16 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         built elsewhere, e.g. in a test's temporary directory).
     """
     fmu_paths = dict(fmu_paths or {})
+    _expect(data, dict, what="the configuration must be a table", source=source, key="")
     _check_keys(data, _TOP_KEYS, source=source, where="")
+    limits = _expect(data.get("limits", {}), dict, what="[limits] must be a table",
+                     source=source, key="limits")
+    _check_keys(limits, _LIMIT_KEYS, source=source, where="limits")
+    max_extracted_bytes = limits.get("max_extracted_bytes", DEFAULT_MAX_EXTRACTED_BYTES)
+    if (isinstance(max_extracted_bytes, bool) or not isinstance(max_extracted_bytes, int)
+            or max_extracted_bytes < 1):
+        raise ConfigError(f"max_extracted_bytes must be a positive integer (bytes), got "
+                          f"{max_extracted_bytes!r}", source=source, key="limits.max_extracted_bytes")
     experiment = _expect(data.get("experiment", {}), dict, what="[experiment] must be a table",
                          source=source, key="experiment")
     _check_keys(experiment, _EXPERIMENT_KEYS, source=source, where="experiment")
@@ -102,17 +157,19 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         if "fmu" in entry and "python" in entry:
             raise ConfigError("give 'fmu' or 'python', not both", source=source, key=here)
         if name in fmu_paths:
-            fmu_path = Path(fmu_paths.pop(name)).resolve()
-            model = read_model_info(fmu_path, source=source, key=f"{here}.fmu")
+            fmu_path = _fmu_path(Path("."), os.fspath(fmu_paths.pop(name)), source=source, key=f"{here}.fmu")
+            model = read_model_info(fmu_path, source=source, key=f"{here}.fmu",
+                                    max_extracted_bytes=max_extracted_bytes)
         elif "fmu" in entry:
             raw = _expect(entry["fmu"], str, what="'fmu' must be a path string", source=source, key=f"{here}.fmu")
-            fmu_path = (base / raw).resolve()
-            model = read_model_info(fmu_path, source=source, key=f"{here}.fmu")
+            fmu_path = _fmu_path(base, raw, source=source, key=f"{here}.fmu")
+            model = read_model_info(fmu_path, source=source, key=f"{here}.fmu",
+                                    max_extracted_bytes=max_extracted_bytes)
         elif "python" in entry:
             python = _expect(entry["python"], str, what="'python' must be 'module:Class'",
                              source=source, key=f"{here}.python")
             slave_class = _import_slave_class(python, source=source, key=f"{here}.python")
-            model = model_info_from_slave_class(slave_class)
+            model = _slave_model_info(slave_class, spec=python, source=source, key=f"{here}.python")
         else:
             raise ConfigError("missing required key 'fmu' (path to the FMU, relative to this file)",
                               source=source, key=f"{here}.fmu")
@@ -145,11 +202,16 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
     if record is not None:
         _expect(record, list, what="variables must be an array of 'instance.variable' strings",
                 source=source, key="output.variables")
+        for i, item in enumerate(record):
+            _expect(item, str, what="must be an 'instance.variable' string", source=source,
+                    key=f"output.variables[{i}]")
         record = tuple(record)
     order = experiment.get("order")
     if order is not None:
         _expect(order, list, what="order must be an array of instance names", source=source,
                 key="experiment.order")
+        for i, item in enumerate(order):
+            _expect(item, str, what="must be an instance name", source=source, key=f"experiment.order[{i}]")
         order = tuple(order)
     return SystemDescription(
         instances=tuple(instances), connections=tuple(connections),
@@ -158,7 +220,8 @@ def system_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
         output_interval=experiment.get("output_interval"),
         algorithm=experiment.get("algorithm", "jacobi"), order=order, record=record,
         init_max_iterations=experiment.get("init_max_iterations", 20),
-        tolerance=experiment.get("tolerance"), source=source)
+        tolerance=experiment.get("tolerance"), source=source,
+        max_extracted_bytes=max_extracted_bytes)
 
 
 def load_system(path: str | os.PathLike, *,
@@ -176,11 +239,59 @@ def load_system(path: str | os.PathLike, *,
     """
     path = Path(path)
     source = str(path)
+    text = _read_config_text(path, source=source)
     try:
-        with open(path, "rb") as stream:
-            data = tomllib.load(stream)
-    except FileNotFoundError:
-        raise ConfigError("configuration file does not exist", source=source) from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", source=source) from None
+    except RecursionError:
+        raise ConfigError("not valid TOML here: arrays or tables nested too deeply",
+                          source=source) from None
     return system_from_dict(data, base_dir=path.parent, source=source, fmu_paths=fmu_paths)
+
+
+def _read_config_text(path: Path, *, source: str) -> str:
+    """The file's text, refusing anything but a regular UTF-8 file of at most MAX_CONFIG_BYTES.
+
+    The file is opened without blocking and checked with fstat before it is read, so a
+    FIFO or a device is refused instead of waited on.
+    """
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        descriptor = os.open(path, flags)
+    except FileNotFoundError:
+        raise ConfigError("configuration file does not exist", source=source) from None
+    except IsADirectoryError:
+        raise ConfigError("the configuration is a directory, not a file", source=source) from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"configuration file cannot be opened: {_path_reason(exc)}",
+                          source=source) from None
+    try:
+        info = os.fstat(descriptor)
+        if stat.S_ISDIR(info.st_mode):
+            raise ConfigError("the configuration is a directory, not a file", source=source)
+        if not stat.S_ISREG(info.st_mode):
+            raise ConfigError("the configuration is not a regular file (a FIFO, socket or "
+                              "device?); give a TOML file", source=source)
+        if info.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"configuration file is {info.st_size} bytes, more than the "
+                              f"{MAX_CONFIG_BYTES} a system description may have", source=source)
+        chunks = []
+        while True:
+            chunk = os.read(descriptor, 1 << 16)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            if sum(map(len, chunks)) > MAX_CONFIG_BYTES:
+                raise ConfigError(f"configuration file is more than {MAX_CONFIG_BYTES} bytes",
+                                  source=source)
+    except OSError as exc:
+        raise ConfigError(f"configuration file cannot be read: {_path_reason(exc)}",
+                          source=source) from None
+    finally:
+        os.close(descriptor)
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (TOML files are UTF-8): byte {exc.object[exc.start]:#04x} "
+                          f"at offset {exc.start}", source=source) from None

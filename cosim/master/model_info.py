@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat as _stat
 import tempfile
 import zipfile
 from xml.etree import ElementTree
@@ -16,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import archive as _archive
+from .archive import DEFAULT_MAX_EXTRACTED_BYTES
 from .errors import ConfigError
 
 __all__ = ["VariableInfo", "ModelInfo", "read_model_info", "model_info_from_slave_class",
@@ -42,6 +45,13 @@ class VariableInfo:
         The start value as written in the XML, if any.
     unit : str or None
         The unit, if declared.
+    initial : str or None
+        The ``initial`` attribute as written (``exact``, ``approx``, ``calculated``), if any;
+        :attr:`effective_initial` applies the FMI 2.0 defaults.
+    items : tuple of (str, int)
+        For an Enumeration, its declared type's items as (name, value), in declaration order.
+    declared_type : str or None
+        The name of the declared type (``declaredType``), if any.
     """
 
     name: str
@@ -51,11 +61,44 @@ class VariableInfo:
     variability: str
     start: str | None = None
     unit: str | None = None
+    initial: str | None = None
+    items: tuple[tuple[str, int], ...] = ()
+    declared_type: str | None = None
+
+    @property
+    def effective_initial(self) -> str | None:
+        """``initial`` with the FMI 2.0 defaults (sec. 2.2.7, the causality/variability table).
+
+        None where the attribute is not allowed (inputs, the independent variable).
+        """
+        if self.causality in ("input", "independent"):
+            return None
+        if self.initial is not None:
+            return self.initial
+        if self.variability == "constant":
+            return "exact"
+        if self.causality == "parameter":
+            return "exact"
+        return "calculated"  # calculatedParameter, output, local
 
     @property
     def settable(self) -> bool:
-        """Whether a start value may be set before initialisation (FMI 2.0 sec. 3.2.3)."""
-        return self.causality in ("parameter", "input") and self.variability != "constant"
+        """Whether a start value may be set before initialisation (FMI 2.0 sec. 3.2.3, 4.2.4).
+
+        fmi2SetXXX is allowed before initialisation ends for inputs and for variables whose
+        variability is not ``constant`` and whose initial is ``exact`` or ``approx`` (for
+        example parameters, and outputs or locals declared ``initial="exact"``).
+        """
+        if self.variability == "constant":
+            return False
+        return self.causality == "input" or self.effective_initial in ("exact", "approx")
+
+    def item_name(self, value: int) -> str | None:
+        """The name of the Enumeration item with `value`, or None."""
+        for name, item_value in self.items:
+            if item_value == value:
+                return name
+        return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,6 +119,9 @@ class ModelInfo:
     sha256 : str or None
         Hash of the FMU file (None for an in-process slave).
     generation_tool : str or None
+    extracted_bytes : int or None
+        What the FMU extracts to (bytes, the sum of its members' declared sizes); None
+        for an in-process slave.
     """
 
     model_name: str
@@ -86,6 +132,7 @@ class ModelInfo:
     variables: tuple[VariableInfo, ...]
     sha256: str | None = None
     generation_tool: str | None = None
+    extracted_bytes: int | None = None
     _by_name: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -111,11 +158,26 @@ def _file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _model_info_from_fmpy(md, *, sha256: str | None) -> ModelInfo:
+def _enumeration_items(variable) -> tuple[tuple[str, int], ...]:
+    declared = variable.declaredType
+    items = getattr(declared, "items", None) or ()
+    out = []
+    for item in items:
+        try:
+            out.append((str(item.name), int(item.value)))
+        except (TypeError, ValueError):
+            continue  # an item without an integer value cannot be set; fmpy's validation reports it
+    return tuple(out)
+
+
+def _model_info_from_fmpy(md, *, sha256: str | None, extracted_bytes: int | None = None) -> ModelInfo:
     variables = tuple(
         VariableInfo(name=v.name, value_reference=int(v.valueReference), type=v.type,
                      causality=v.causality or "local", variability=v.variability or "continuous",
-                     start=None if v.start is None else str(v.start), unit=v.unit)
+                     start=None if v.start is None else str(v.start), unit=v.unit,
+                     initial=v.initial,
+                     items=_enumeration_items(v) if v.type == "Enumeration" else (),
+                     declared_type=getattr(v.declaredType, "name", None))
         for v in md.modelVariables
     )
     cs = md.coSimulation
@@ -123,62 +185,92 @@ def _model_info_from_fmpy(md, *, sha256: str | None) -> ModelInfo:
         model_name=md.modelName, model_identifier=cs.modelIdentifier if cs else "",
         guid=md.guid or "", fmi_version=md.fmiVersion,
         can_handle_variable_step=bool(cs.canHandleVariableCommunicationStepSize) if cs else False,
-        variables=variables, sha256=sha256, generation_tool=md.generationTool)
+        variables=variables, sha256=sha256, generation_tool=md.generationTool,
+        extracted_bytes=extracted_bytes)
 
 
 _MODEL_INFO_CACHE: dict[tuple[str, int, int], ModelInfo] = {}
 
 
-def read_model_info(path: Path, *, source: str | None = None, key: str | None = None) -> ModelInfo:
-    """Read and check an FMU's model description.
+def read_model_info(path: Path, *, source: str | None = None, key: str | None = None,
+                    max_extracted_bytes: int = DEFAULT_MAX_EXTRACTED_BYTES) -> ModelInfo:
+    """Read and check an FMU's model description, and check the archive itself.
+
+    Nothing is extracted or loaded.  The archive rules are those of
+    :mod:`cosim.master.archive`: safe member names, CRCs, at most `max_extracted_bytes`
+    (bytes) in all, and a ``modelIdentifier`` that is a plain file name.
 
     Raises
     ------
     ConfigError
-        If the file is missing, is not an FMU, is not FMI 2.0 or does not support
-        co-simulation.
+        If the file is missing, is not a regular file, is not an FMU, breaks an archive
+        rule, is not FMI 2.0 or does not support co-simulation.
     """
     from fmpy import read_model_description
 
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"FMU file '{path}' does not exist", source=source, key=key)
-    stat = path.stat()
+    try:
+        stat = path.stat()
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        reason = "does not exist" if isinstance(exc, FileNotFoundError) else f"cannot be read: {_reason(exc)}"
+        raise ConfigError(f"FMU file '{path}' {reason}", source=source, key=key) from None
+    if not _stat.S_ISREG(stat.st_mode):
+        raise ConfigError(f"FMU file '{path}' is not a regular file", source=source, key=key)
     cache_key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
     cached = _MODEL_INFO_CACHE.get(cache_key)
     if cached is not None:
-        return cached
-    if not zipfile.is_zipfile(path):
-        raise ConfigError(f"'{path}' is not an FMU (not a ZIP archive)", source=source, key=key)
-    with zipfile.ZipFile(path) as archive:
-        if "modelDescription.xml" not in archive.namelist():
-            raise ConfigError(f"'{path}' is not an FMU (no modelDescription.xml)",
+        if cached.extracted_bytes is not None and cached.extracted_bytes > max_extracted_bytes:
+            raise ConfigError(_archive._limit_message(path, cached.extracted_bytes, max_extracted_bytes),
                               source=source, key=key)
-        try:
-            root = ElementTree.fromstring(archive.read("modelDescription.xml"))
-        except ElementTree.ParseError as exc:
-            raise ConfigError(f"'{path}' is not an FMU (modelDescription.xml: {exc})",
-                              source=source, key=key) from None
+        return cached
+    try:
+        if not zipfile.is_zipfile(path):
+            raise ConfigError(f"'{path}' is not an FMU (not a ZIP archive)", source=source, key=key)
+        with zipfile.ZipFile(path) as archive:
+            extracted_bytes = _archive.check_archive(path, archive, max_extracted_bytes=max_extracted_bytes,
+                                                     source=source, key=key)
+            if "modelDescription.xml" not in archive.namelist():
+                raise ConfigError(f"'{path}' is not an FMU (no modelDescription.xml)",
+                                  source=source, key=key)
+            try:
+                root = ElementTree.fromstring(archive.read("modelDescription.xml"))
+            except ElementTree.ParseError as exc:
+                raise ConfigError(f"'{path}' is not an FMU (modelDescription.xml: {exc})",
+                                  source=source, key=key) from None
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise ConfigError(f"'{path}' is not a readable FMU: {_reason(exc)}", source=source, key=key) from None
     version = root.get("fmiVersion")
     if version != "2.0":
         raise ConfigError(f"'{path}' is an FMI {version} FMU; the master needs FMI 2.0",
                           source=source, key=key)
-    if root.find("CoSimulation") is None:
+    co_simulation = root.find("CoSimulation")
+    if co_simulation is None:
         raise ConfigError(f"'{path}' does not support co-simulation (model exchange only); "
                           "the master needs an FMI 2.0 co-simulation FMU", source=source, key=key)
+    # before fmpy reads anything: the identifier names the library that will be loaded
+    _archive.check_model_identifier(co_simulation.get("modelIdentifier") or "", path=path,
+                                    source=source, key=key)
     try:
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # fmpy raises plain Exception for many malformed files
-        raise ConfigError(f"'{path}' is not a readable FMU: {exc}", source=source, key=key) from exc
+        raise ConfigError(f"'{path}' is not a readable FMU: {_reason(exc)}", source=source, key=key) from exc
     if md.fmiVersion != "2.0":
         raise ConfigError(f"'{path}' is an FMI {md.fmiVersion} FMU; the master needs FMI 2.0",
                           source=source, key=key)
     if md.coSimulation is None:
         raise ConfigError(f"'{path}' does not support co-simulation (model exchange only); "
                           "the master needs an FMI 2.0 co-simulation FMU", source=source, key=key)
-    info = _model_info_from_fmpy(md, sha256=_file_sha256(path))
+    try:
+        info = _model_info_from_fmpy(md, sha256=_file_sha256(path), extracted_bytes=extracted_bytes)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"'{path}' has a malformed modelDescription.xml: {_reason(exc)}",
+                          source=source, key=key) from None
     _MODEL_INFO_CACHE[cache_key] = info
     return info
+
+
+def _reason(exc: BaseException) -> str:
+    return getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
 
 
 def model_info_from_slave_class(slave_class: type) -> ModelInfo:
@@ -203,20 +295,59 @@ def model_info_from_slave_class(slave_class: type) -> ModelInfo:
 # value parsing
 # ----------------------------------------------------------------------------------------
 
-def parse_value(text: str, var_type: str) -> bool | int | float | str:
-    """Parse a command-line value for a variable of FMI type `var_type`.
+#: the range of an FMI 2.0 Integer (and Enumeration) value: the C type fmi2Integer is int
+INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
+
+
+def _check_int32(value: int, var_type: str) -> int:
+    if not INT32_MIN <= value <= INT32_MAX:
+        raise ValueError(f"{value} is outside the range of an FMI {var_type} "
+                         f"(32-bit: {INT32_MIN} to {INT32_MAX})")
+    return value
+
+
+def _check_item(value: int, var: VariableInfo) -> int:
+    if var.items and var.item_name(value) is None:
+        raise ValueError(f"{value} is not a value of {var.declared_type or 'the enumeration'}; "
+                         "items: " + ", ".join(f"{name} = {item}" for name, item in var.items))
+    return value
+
+
+def _enumeration_from_name(text: str, var: VariableInfo) -> int:
+    for name, value in var.items:
+        if name == text:
+            return value
+    from .errors import did_you_mean
+
+    items = ", ".join(f"{name} = {item}" for name, item in var.items) or "none declared"
+    raise ValueError(f"'{text}' is not an item of {var.declared_type or 'the enumeration'}"
+                     + did_you_mean(text, [name for name, _ in var.items]) + f"; items: {items}")
+
+
+def parse_value(text: str, var: VariableInfo | str) -> bool | int | float | str:
+    """Parse a command-line value for the variable `var` (or a variable of FMI type `var`).
+
+    Integers must fit FMI's 32-bit ``fmi2Integer``; an Enumeration takes an item name or
+    an item value (checked against the declared items when `var` is a VariableInfo).
 
     Raises
     ------
     ValueError
-        If `text` is not a literal of that type.
+        If `text` is not a literal of that type, or out of its range.
     """
+    var_type = var if isinstance(var, str) else var.type
     stripped = text.strip()
     if var_type == "Real":
         value = float(stripped)
         return value
+    if var_type == "Enumeration" and not isinstance(var, str):
+        try:
+            number = int(stripped)
+        except ValueError:
+            return _enumeration_from_name(stripped, var)
+        return _check_item(_check_int32(number, var_type), var)
     if var_type in ("Integer", "Enumeration"):
-        return int(stripped)
+        return _check_int32(int(stripped), var_type)
     if var_type == "Boolean":
         lowered = stripped.lower()
         if lowered in ("true", "1", "yes", "on"):
@@ -228,20 +359,32 @@ def parse_value(text: str, var_type: str) -> bool | int | float | str:
 
 
 def coerce_start(value: Any, var: VariableInfo) -> bool | int | float | str:
-    """Check a configured start value against the variable's type; return it typed."""
+    """Check a configured start value against the variable's type and range; return it typed.
+
+    A Real takes any number (an integer that does not fit a double is refused); an
+    Integer an integer within 32 bits; an Enumeration an item value or an item name
+    (returned as its value); a Boolean true or false; a String a string.
+    """
     if var.type == "Real":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"a Real needs a number, got {value!r}")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise ValueError(f"{value} does not fit a Real (64-bit floating point)") from None
+    if var.type == "Enumeration" and isinstance(value, str):
+        return _enumeration_from_name(value, var)
     if var.type in ("Integer", "Enumeration"):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"an {var.type} needs an integer, got {value!r}")
-        return int(value)
+        value = _check_int32(int(value), var.type)
+        return _check_item(value, var) if var.type == "Enumeration" else value
     if var.type == "Boolean":
         if not isinstance(value, bool):
             raise ValueError(f"a Boolean needs true or false, got {value!r}")
         return value
     if not isinstance(value, str):
         raise ValueError(f"a String needs a string, got {value!r}")
+    if "\x00" in value:
+        raise ValueError("a String start value cannot contain a NUL character")
     return value
-

@@ -68,6 +68,7 @@ class Slave:
         self._initialised = False
         self._failed_status: int | None = None
         self._closed = False
+        self._held: list[tuple[int, str]] | None = None
 
     # -- logging -----------------------------------------------------------------------
     def _log(self, status: int, category: str, message: str) -> None:
@@ -75,7 +76,25 @@ class Slave:
         line = f"[{label}] {category}: {message}" if category else f"[{label}] {message}"
         self.log_lines.append(line)
         level = _LOG_LEVELS[status] if 0 <= status < len(_LOG_LEVELS) else logging.ERROR
+        if self._held is not None:
+            self._held.append((level, line))
+            return
         self.logger.log(level, "%s", line)
+
+    def hold_log(self) -> None:
+        """Keep the FMU's messages (still in :attr:`log_lines`) until :meth:`release_log`.
+
+        The execution holds them while start values are applied: when the FMU refuses a
+        value, the one-line configuration error replaces the FMU's (and its tool's) text.
+        """
+        if self._held is None:
+            self._held = []
+
+    def release_log(self, *, emit: bool = True) -> None:
+        """Stop holding; log the held messages (or, with ``emit=False``, drop them)."""
+        held, self._held = self._held, None
+        for level, line in (held or ()) if emit else ():
+            self.logger.log(level, "%s", line)
 
     def _fail(self, function: str, status: int, message: str = "") -> None:
         if status >= 3:  # error or fatal: only fmi2FreeInstance (or reset) is allowed now
@@ -179,13 +198,18 @@ class FMUSlave(Slave):
         Where the FMU was extracted (shared by all instances of the same FMU).
     """
 
-    def __init__(self, name: str, model: ModelInfo, unzip_dir: str):
+    def __init__(self, name: str, model: ModelInfo, unzip_dir: str, *, fmu_path=None):
         super().__init__(name, model)
         from fmpy.fmi2 import FMU2Slave
 
+        from .archive import library_path
+
+        # checked before fmpy's dlopen runs any of the library's code (ConfigError otherwise)
+        library = library_path(unzip_dir, model.model_identifier, fmu=fmu_path or unzip_dir)
         try:
             self._fmu = FMU2Slave(guid=model.guid, unzipDirectory=unzip_dir,
-                                  modelIdentifier=model.model_identifier, instanceName=name)
+                                  modelIdentifier=model.model_identifier, instanceName=name,
+                                  libraryPath=library)
         except Exception as exc:  # fmpy raises plain Exception when the library cannot load
             raise SimulationError(f"cannot load the FMU's shared library: {exc}", instance=name) from exc
         self._functions = self._fmu._functions
