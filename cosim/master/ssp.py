@@ -108,8 +108,9 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
                 continue
             connector = ET.SubElement(connectors, _q(SSD, "Connector"), {"name": var.name, "kind": kind})
             type_attributes = {"unit": var.unit} if var.type == "Real" and var.unit in units else {}
-            ET.SubElement(connector, _q(SSC, var.type if var.type != "Enumeration" else "Integer"),
-                          type_attributes)
+            if var.type == "Enumeration":  # refers to the ssd:Enumerations entry of its type
+                type_attributes = {"name": _enumeration_name(spec.name, var)}
+            ET.SubElement(connector, _q(SSC, var.type), type_attributes)
         if spec.parameters:
             bindings = ET.SubElement(component, _q(SSD, "ParameterBindings"))
             binding = ET.SubElement(bindings, _q(SSD, "ParameterBinding"))
@@ -120,8 +121,12 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
             for var_name, value in spec.parameters:
                 var = spec.model.variable(var_name)
                 parameter = ET.SubElement(parameters, _q(SSV, "Parameter"), {"name": var_name})
-                ssv_type = var.type if var.type != "Enumeration" else "Integer"
-                ET.SubElement(parameter, _q(SSV, ssv_type), {"value": _format(value)})
+                if var.type == "Enumeration":  # SSV gives an enumeration's value by item name
+                    ET.SubElement(parameter, _q(SSV, "Enumeration"),
+                                  {"value": var.item_name(value) or str(value),
+                                   "name": _enumeration_name(spec.name, var)})
+                else:
+                    ET.SubElement(parameter, _q(SSV, var.type), {"value": _format(value)})
     if system.connections:
         connections = ET.SubElement(ssd_system, _q(SSD, "Connections"))
         for connection in system.connections:
@@ -146,6 +151,30 @@ def _ssd_tree(system: SystemDescription, sources: dict[str, str], name: str) -> 
         ET.SubElement(master, _q(COSIM, "Instance"),
                       {"name": spec.name, "stepMultiple": str(spec.step_multiple)})
     return root
+
+
+def _enumeration_name(instance: str, var) -> str:
+    """The SSD name of `var`'s enumeration type: its declared type, scoped by the instance."""
+    return f"{instance}.{var.declared_type or var.name}"
+
+
+def _insert_enumerations(root: ET.Element, system: SystemDescription) -> None:
+    """``ssd:Enumerations`` (after ``ssd:System``, as SSD 1.0 orders them) for every
+    enumeration type a connector or parameter uses, with its items."""
+    types: dict[str, tuple] = {}
+    for spec in system.instances:
+        for var in spec.model.variables:
+            if var.type == "Enumeration":
+                types.setdefault(_enumeration_name(spec.name, var), var.items)
+    if not types:
+        return
+    enumerations = ET.Element(_q(SSD, "Enumerations"))
+    for type_name, items in types.items():
+        enumeration = ET.SubElement(enumerations, _q(SSC, "Enumeration"), {"name": type_name})
+        for item_name, value in items:
+            ET.SubElement(enumeration, _q(SSC, "Item"), {"name": item_name, "value": str(value)})
+    position = list(root).index(root.find(_q(SSD, "System"))) + 1
+    root.insert(position, enumerations)
 
 
 def export_ssp(system: SystemDescription, out_path: str | Path, *, name: str | None = None) -> Path:
@@ -183,6 +212,7 @@ def export_ssp(system: SystemDescription, out_path: str | Path, *, name: str | N
             archive_names[spec.fmu] = f"resources/{candidate}"
         sources[spec.name] = archive_names[spec.fmu]
     tree = _ssd_tree(system, sources, name or out.stem)
+    _insert_enumerations(tree, system)
     ET.indent(tree)
     ssd_bytes = ET.tostring(tree, encoding="UTF-8", xml_declaration=True)
     buffer = io.BytesIO()
