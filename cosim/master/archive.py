@@ -18,9 +18,11 @@ is a :class:`~cosim.master.errors.ConfigError` naming the file and the rule.
 """
 from __future__ import annotations
 
+import atexit
 import os
 import re
 import shutil
+import tempfile
 import zipfile
 import zlib
 from pathlib import Path
@@ -28,6 +30,7 @@ from pathlib import Path
 from .errors import ConfigError
 
 __all__ = ["DEFAULT_MAX_EXTRACTED_BYTES", "MAX_EXTRACTED_BYTES_KEY", "unsafe_member_reason",
+           "validate_limits", "extracted_fmu",
            "check_archive", "check_model_identifier", "extract_archive", "library_path"]
 
 #: default cap on the bytes one FMU may extract to (1 GiB; this project's FMUs take < 1 MB)
@@ -178,3 +181,55 @@ def library_path(unzip_dir: str | os.PathLike, model_identifier: str, *, fmu: Pa
         raise ConfigError(f"'{fmu}': the shared library of modelIdentifier {model_identifier!r} "
                           f"resolves to {candidate}, outside the extraction folder; refusing to load it")
     return str(candidate)
+
+
+def validate_limits(system) -> list[ConfigError]:
+    """Problems with a system description's ``[limits]``: the cap itself, and FMUs above it."""
+    limit = system.max_extracted_bytes
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        return [ConfigError(f"max_extracted_bytes must be a positive integer (bytes), got {limit!r}",
+                            source=system.source, key=MAX_EXTRACTED_BYTES_KEY)]
+    return [ConfigError(f"the FMU '{spec.fmu}' of instance '{spec.name}' extracts to "
+                        f"{spec.model.extracted_bytes} bytes, more than {MAX_EXTRACTED_BYTES_KEY} = {limit}",
+                        source=system.source, key=MAX_EXTRACTED_BYTES_KEY)
+            for spec in system.instances
+            if spec.model.extracted_bytes is not None and spec.model.extracted_bytes > limit]
+
+
+_EXTRACTED: dict[tuple[str, str | None], str] = {}
+_EXTRACT_ROOT: list[str] = []
+
+
+def _remove_extractions(root: str, owner: int) -> None:
+    if os.getpid() == owner:  # a forked child inherits the handlers, not the folder
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -> str:
+    """The directory into which the FMU at `path` is extracted, once per process.
+
+    Every instance of the same FMU file (same path and hash), in this and in later runs,
+    shares one extraction: the FMU's library and, for pythonfmu FMUs, its Python
+    modules are loaded once per process, and importers that check where their code
+    was imported from see the same resources folder every time.  The extraction
+    follows the rules of :mod:`cosim.master.archive` (at most `max_extracted_bytes`).
+
+    The folder is deleted when the process exits: from atexit, and from a
+    multiprocessing finalizer, which a pool worker runs when it exits normally (it does
+    not run atexit handlers when it was forked).
+    """
+    key = (str(path), sha256)
+    directory = _EXTRACTED.get(key)
+    if directory is None:
+        if not _EXTRACT_ROOT:
+            from multiprocessing import util
+
+            root = tempfile.mkdtemp(prefix="cosim-fmus-")
+            _EXTRACT_ROOT.append(root)
+            atexit.register(_remove_extractions, root, os.getpid())
+            util.Finalize(None, _remove_extractions, args=(root, os.getpid()), exitpriority=0)
+        target = Path(_EXTRACT_ROOT[0], f"{len(_EXTRACTED)}-{path.stem}")
+        extract_archive(path, target, max_extracted_bytes=max_extracted_bytes)
+        directory = str(target)
+        _EXTRACTED[key] = directory
+    return directory

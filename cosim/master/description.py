@@ -9,14 +9,14 @@ bad name or a bad setting.  Reading a TOML file into one is :mod:`cosim.master.l
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from .archive import DEFAULT_MAX_EXTRACTED_BYTES, MAX_EXTRACTED_BYTES_KEY
+from .archive import DEFAULT_MAX_EXTRACTED_BYTES, validate_limits
 from .errors import ConfigError, did_you_mean as _did_you_mean
+from .timing import MAX_BASE_STEPS, finite_number, multiple_of
 from .model_info import ModelInfo, VariableInfo, coerce_start as _coerce_start, parse_value, read_model_info
 
 __all__ = [
@@ -25,18 +25,12 @@ __all__ = [
     "validate_limits", "MAX_BASE_STEPS",
 ]
 
-#: the most base steps a run may have (2**40: about 35 years of 1 ms steps); beyond it the
-#: step counter and t0 + k h lose the exactness the master relies on
-MAX_BASE_STEPS = 2 ** 40
-
 #: the coupling algorithms the master implements
 ALGORITHMS = ("jacobi", "gauss-seidel")
 
 #: FMI 2.0 types the master can exchange and record (String can only be set as a start value)
 NUMERIC_TYPES = ("Real", "Integer", "Boolean", "Enumeration")
 
-#: relative tolerance for "is a multiple of h" (floating-point input such as 0.1 / 0.0005)
-MULTIPLE_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -144,6 +138,12 @@ class SystemDescription:
 
     def __post_init__(self):
         self.check()
+        # start values typed by their variables: an Enumeration given by item name holds its
+        # value, a Real given as a TOML integer a float (check() proved that they convert)
+        typed = tuple(dataclasses.replace(spec, parameters=tuple(
+            (name, _coerce_start(value, spec.model.variable(name))) for name, value in spec.parameters))
+            for spec in self.instances)
+        object.__setattr__(self, "instances", typed)
 
     # -- checks -------------------------------------------------------------------------
     def validate(self) -> list[ConfigError]:
@@ -181,12 +181,12 @@ class SystemDescription:
     @property
     def base_step_count(self) -> int:
         """Number of base steps K; the last one is shortened when the span is not a multiple of h."""
-        count, _ = _multiple_of(self.stop_time - self.start_time, self.step_size)
+        count, _ = multiple_of(self.stop_time - self.start_time, self.step_size)
         return count
 
     @property
     def shortened_last_step(self) -> bool:
-        return not _multiple_of(self.stop_time - self.start_time, self.step_size)[1]
+        return not multiple_of(self.stop_time - self.start_time, self.step_size)[1]
 
     def resolved_order(self) -> tuple[str, ...]:
         """The stepping order for Gauss-Seidel and the initialisation sweeps.
@@ -264,7 +264,7 @@ class SystemDescription:
             here = f"{key}.{qualified_name}"
             var = _resolve_name(self, qualified_name, source=self.source, key=here)
             if not var.settable:
-                raise ConfigError(_not_settable(qualified_name, var), source=self.source, key=here)
+                raise ConfigError(var.start_value_refusal(qualified_name), source=self.source, key=here)
             try:
                 typed = (parse_value(value, var) if isinstance(value, str) and var.type != "String"
                          else _coerce_start(value, var))
@@ -328,34 +328,6 @@ _REPLACEABLE = ("step_size", "stop_time", "start_time", "output_interval", "algo
                 "max_extracted_bytes")
 
 
-def _not_settable(qualified_name: str, var: VariableInfo) -> str:
-    return (f"'{qualified_name}' has causality '{var.causality}', variability '{var.variability}' "
-            f"and initial '{var.effective_initial}'; FMI 2.0 takes start values only for inputs "
-            "and for non-constant variables with initial 'exact' or 'approx' (parameters, "
-            "and outputs or locals declared so)")
-
-
-def _finite_number(value) -> bool:
-    """A bool-free int or float that is finite as a double (a huge TOML integer is not)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:
-        return False
-
-
-def _multiple_of(span: float, step: float) -> tuple[int, bool]:
-    """(number of steps of size `step` that cover `span`, whether they fit exactly)."""
-    ratio = span / step
-    if not math.isfinite(ratio):  # validate_experiment refuses such a run; no OverflowError here
-        return 1, False
-    nearest = round(ratio)
-    if nearest >= 1 and abs(ratio - nearest) <= MULTIPLE_RTOL * max(1.0, abs(ratio)):
-        return int(nearest), True
-    return max(1, math.ceil(ratio)), False
-
-
 def _resolve_name(system: SystemDescription, qualified_name: str, *, source: str | None,
                   key: str) -> VariableInfo:
     """The variable named ``instance.variable``, or a ConfigError with a "did you mean"."""
@@ -381,7 +353,7 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
     problems = []
 
     def number(value) -> bool:
-        return _finite_number(value)
+        return finite_number(value)
 
     if not number(system.step_size) or system.step_size <= 0:
         problems.append(ConfigError(f"step_size must be a positive number of seconds, got "
@@ -406,7 +378,7 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
         if not number(system.output_interval) or system.output_interval <= 0:
             problems.append(ConfigError(f"output_interval must be positive, got {system.output_interval!r}",
                                         source=src, key="experiment.output_interval"))
-        elif not _multiple_of(system.output_interval, system.step_size)[1]:
+        elif not multiple_of(system.output_interval, system.step_size)[1]:
             problems.append(ConfigError(
                 f"output_interval {system.output_interval!r} s is not a multiple of the step size "
                 f"h = {system.step_size!r} s", source=src, key="experiment.output_interval"))
@@ -437,15 +409,6 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
     return problems
 
 
-def validate_limits(system: SystemDescription) -> list[ConfigError]:
-    """Problems with the ``[limits]`` table."""
-    limit = system.max_extracted_bytes
-    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
-        return [ConfigError(f"max_extracted_bytes must be a positive integer (bytes), got {limit!r}",
-                            source=system.source, key=MAX_EXTRACTED_BYTES_KEY)]
-    return []
-
-
 def validate_instances(system: SystemDescription) -> list[ConfigError]:
     """Problems with instance names, step multiples, start values and variable-step needs."""
     src = system.source
@@ -461,12 +424,6 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
         if (spec.fmu is None) == (spec.slave_class is None):
             problems.append(ConfigError("give exactly one of 'fmu' (a file) and 'python' (module:Class)",
                                         source=src, key=here))
-        size = spec.model.extracted_bytes
-        limit = system.max_extracted_bytes
-        if size is not None and not validate_limits(system) and size > limit:
-            problems.append(ConfigError(
-                f"the FMU '{spec.fmu}' of instance '{spec.name}' extracts to {size} bytes, more "
-                f"than {MAX_EXTRACTED_BYTES_KEY} = {limit}", source=src, key=MAX_EXTRACTED_BYTES_KEY))
         multiple = spec.step_multiple
         if (isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1
                 or multiple > MAX_BASE_STEPS):
@@ -481,7 +438,7 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
                 problems.append(ConfigError(f"instance '{spec.name}' has no variable '{name}'"
                                             + _did_you_mean(name, spec.model.names), source=src, key=key))
             elif not var.settable:
-                problems.append(ConfigError(_not_settable(f"{spec.name}.{name}", var),
+                problems.append(ConfigError(var.start_value_refusal(f"{spec.name}.{name}"),
                                             source=src, key=key))
             else:
                 try:
@@ -492,7 +449,7 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
         if problems or not times_valid:
             continue
         macro = multiple * system.step_size
-        fits = _multiple_of(system.stop_time - system.start_time, macro)[1]
+        fits = multiple_of(system.stop_time - system.start_time, macro)[1]
         if not fits and not spec.model.can_handle_variable_step:
             problems.append(ConfigError(
                 f"the run of {system.stop_time - system.start_time!r} s is not a multiple of the "

@@ -21,19 +21,14 @@ reads the recorded variables and tells the observers.
 """
 from __future__ import annotations
 
-import atexit
 import logging
-import os
 import re
-import shutil
-import tempfile
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .algorithms import Algorithm, make_algorithm
-from .archive import extract_archive
+from .archive import extracted_fmu
 from .errors import ConfigError, FMICallError, ParameterError, SimulationError, SimulationTerminated
 from .interrupts import DeferredInterrupts
 from .observers import Observer
@@ -505,45 +500,6 @@ def _parameter_refusal(error: FMICallError, spec, source: str | None) -> Paramet
     key = f"instances.{spec.name}.parameters" + (f".{first}" if first else "")
     return ParameterError(f"instance '{spec.name}' refuses its parameters: {rule}",
                           instance=spec.name, function=error.function, source=source, key=key)
-
-
-_EXTRACTED: dict[tuple[str, str | None], str] = {}
-_EXTRACT_ROOT: list[str] = []
-
-
-def _remove_extractions(root: str, owner: int) -> None:
-    if os.getpid() == owner:  # a forked child inherits the handlers, not the folder
-        shutil.rmtree(root, ignore_errors=True)
-
-
-def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -> str:
-    """The directory into which the FMU at `path` is extracted, once per process.
-
-    Every instance of the same FMU file (same path and hash), in this and in later runs,
-    shares one extraction: the FMU's library and, for pythonfmu FMUs, its Python
-    modules are loaded once per process, and importers that check where their code
-    was imported from see the same resources folder every time.  The extraction
-    follows the rules of :mod:`cosim.master.archive` (at most `max_extracted_bytes`).
-
-    The folder is deleted when the process exits: from atexit, and from a
-    multiprocessing finalizer, which a pool worker runs when it exits normally (it does
-    not run atexit handlers when it was forked).
-    """
-    key = (str(path), sha256)
-    directory = _EXTRACTED.get(key)
-    if directory is None:
-        if not _EXTRACT_ROOT:
-            from multiprocessing import util
-
-            root = tempfile.mkdtemp(prefix="cosim-fmus-")
-            _EXTRACT_ROOT.append(root)
-            atexit.register(_remove_extractions, root, os.getpid())
-            util.Finalize(None, _remove_extractions, args=(root, os.getpid()), exitpriority=0)
-        target = Path(_EXTRACT_ROOT[0], f"{len(_EXTRACTED)}-{path.stem}")
-        extract_archive(path, target, max_extracted_bytes=max_extracted_bytes)
-        directory = str(target)
-        _EXTRACTED[key] = directory
-    return directory
 
 
 def _gather_then(buffer: np.ndarray, indices: np.ndarray, values: np.ndarray,

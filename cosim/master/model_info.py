@@ -93,6 +93,13 @@ class VariableInfo:
             return False
         return self.causality == "input" or self.effective_initial in ("exact", "approx")
 
+    def start_value_refusal(self, qualified_name: str) -> str:
+        """Why `qualified_name` (this variable) takes no start value, for messages."""
+        return (f"'{qualified_name}' has causality '{self.causality}', variability '{self.variability}' "
+                f"and initial '{self.effective_initial}'; FMI 2.0 takes start values only for inputs "
+                "and for non-constant variables with initial 'exact' or 'approx' (parameters, "
+                "and outputs or locals declared so)")
+
     def item_name(self, value: int) -> str | None:
         """The name of the Enumeration item with `value`, or None."""
         for name, item_value in self.items:
