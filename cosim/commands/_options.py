@@ -62,15 +62,17 @@ def prepare_output_dir(path, option: str = "--out") -> Path:
     from ..master.errors import UsageError
 
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{option} {path}: is a file, not a folder")
     try:
+        # inside the try: stat itself fails for a name too long (ENAMETOOLONG) or a NUL byte
+        if path.exists() and not path.is_dir():
+            raise UsageError(f"{option} {path}: is a file, not a folder")
         path.mkdir(parents=True, exist_ok=True)
         descriptor, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
         os.close(descriptor)
         os.unlink(probe)
-    except OSError as exc:
-        raise UsageError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
+    except (OSError, ValueError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise UsageError(f"{option} {path}: cannot write there ({reason})") from None
     return path
 
 
