@@ -11,7 +11,7 @@ import logging
 import math
 from pathlib import Path
 
-from ..master.errors import UsageError
+from ..master.errors import ConfigError, UsageError
 from ..traces.validation import (BandMethod, ToleranceMethod, TubeMethod, nominal_values,
                           validate_files, write_failure_plots)
 
@@ -143,13 +143,19 @@ def main(args: argparse.Namespace) -> int:
         from ._options import prepare_output_dir
 
         prepare_output_dir(args.plot, "--plot")  # a bad folder is found before the comparison
+    # only failed variables keep their points (for --plot): memory stays near the traces' size
     report = validate_files(args.result, args.reference, method=method,
-                            variables=args.variables, prefix=args.prefix)
+                            variables=args.variables, prefix=args.prefix, keep_arrays=False)
     if report.alignment == "interpolated":
         print("note: the time grids differ; the result was interpolated linearly onto the "
               "reference times")
     print(report.format())
     if args.plot is not None and not report.passed:
-        for path in write_failure_plots(report, args.plot):
+        try:
+            paths = write_failure_plots(report, args.plot)
+        except OSError as exc:
+            raise ConfigError(f"cannot write the plots into '{args.plot}': "
+                              f"{exc.strerror or exc}", key="--plot") from None
+        for path in paths:
             print(f"plot: {path}")
     return 0 if report.passed else 1

@@ -27,9 +27,11 @@ from __future__ import annotations
 import datetime as _datetime
 import hashlib
 import io
+import itertools
 import json
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -121,6 +123,18 @@ class Trace:
         return cls(time=np.asarray(time, dtype=float), names=names, values=values,
                    time_name=time_name)
 
+    @classmethod
+    def _adopt(cls, *, time: np.ndarray, names: tuple[str, ...], values: np.ndarray,
+               time_name: str) -> "Trace":
+        """A trace that takes over float64 arrays nobody else holds, without copying them."""
+        trace = object.__new__(cls)
+        time.setflags(write=False)
+        values.setflags(write=False)
+        for name, value in (("time", time), ("names", names), ("values", values),
+                            ("time_name", time_name)):
+            object.__setattr__(trace, name, value)
+        return trace
+
     def column(self, name: str) -> np.ndarray:
         """Samples of variable ``name``, shape (n,); KeyError naming the known columns."""
         try:
@@ -204,6 +218,38 @@ def _split_header(line: str, source: str) -> list[str]:
     return unquoted
 
 
+#: data rows parsed at a time by :func:`read_csv` (memory: one chunk of text beyond the array)
+READ_CHUNK_ROWS = 50_000
+
+
+def _read_rows(stream, n_fields: int, source: str) -> np.ndarray:
+    """The data rows after the header as one (n, n_fields) array, parsed chunk by chunk.
+
+    A first pass counts the rows, so the array is allocated once at its final size and
+    the peak memory is that array plus one chunk of text, whatever the file's length.
+    """
+    start = stream.tell()
+    n_rows = sum(1 for line in stream if line.strip())
+    stream.seek(start)
+    data = np.empty((n_rows, n_fields))
+    filled = 0
+    while filled < n_rows:
+        lines = list(itertools.islice(stream, READ_CHUNK_ROWS))
+        if not lines:
+            break
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # a chunk of blank lines: "no data"
+            block = np.loadtxt(lines, delimiter=",", dtype=float, ndmin=2, comments=None)
+        if block.size == 0:
+            continue
+        if block.shape[1] != n_fields:
+            raise ConfigError(f"rows have {block.shape[1]} fields but the header names {n_fields}",
+                              source=source)
+        data[filled:filled + block.shape[0]] = block
+        filled += block.shape[0]
+    return data[:filled]
+
+
 def read_csv(path: str | Path) -> Trace:
     """Read a trace from a cross-check CSV file (or a master result CSV).
 
@@ -228,20 +274,17 @@ def read_csv(path: str | Path) -> Trace:
     try:
         with open(path, "r", encoding="utf-8", newline="") as stream:
             header = stream.readline()
-            body = stream.read()
+            if not header.strip():
+                raise ConfigError("no header line with the column names", source=source)
+            names = _split_header(header, source)
+            if len(names) < 2:
+                raise ConfigError("needs a time column and at least one variable column (line 1)",
+                                  source=source)
+            data = _read_rows(stream, len(names), source)
+    except ConfigError:
+        raise
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read the file: {exc}", source=source) from exc
-    if not header.strip():
-        raise ConfigError("no header line with the column names", source=source)
-    names = _split_header(header, source)
-    if len(names) < 2:
-        raise ConfigError("needs a time column and at least one variable column (line 1)",
-                          source=source)
-    if not body.strip():
-        raise ConfigError("no data rows after the header", source=source)
-    try:
-        data = np.loadtxt(io.StringIO(body), delimiter=",", dtype=float, ndmin=2,
-                          comments=None)
     except ValueError as exc:
         raise ConfigError(f"bad data row (numbers only, {len(names)} per row, no comments): {exc}",
                           source=source) from exc
@@ -250,8 +293,8 @@ def read_csv(path: str | Path) -> Trace:
     if data.shape[1] != len(names):
         raise ConfigError(f"rows have {data.shape[1]} fields but the header names {len(names)}",
                           source=source)
-    trace = Trace(time=data[:, 0], names=tuple(names[1:]), values=data[:, 1:],
-                  time_name=names[0])
+    trace = Trace._adopt(time=np.ascontiguousarray(data[:, 0]), names=tuple(names[1:]),
+                         values=data[:, 1:], time_name=names[0])
     check_trace(trace, source=source)
     return trace
 

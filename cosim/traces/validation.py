@@ -378,23 +378,32 @@ def _align(result_time: np.ndarray, reference_time: np.ndarray):
     return "interpolated", None
 
 
-def _summary(name, column, time, reference, result, lower, upper, detail, passed=None):
+_NO_POINTS = np.empty(0)
+_NO_POINTS.setflags(write=False)
+
+
+def _summary(name, column, time, reference, result, lower, upper, detail, passed=None,
+             keep_arrays=True):
     deviation = np.abs(result - reference)
     deviation = np.where(np.isfinite(deviation), deviation, np.inf)
     outside = ~((result >= lower) & (result <= upper))  # NaN counts as outside
     n_outside = int(np.count_nonzero(outside))
+    first_outside = float(time[np.argmax(outside)]) if n_outside else None
+    time_of_worst = float(time[int(np.argmax(deviation))]) if deviation.size else float("nan")
     worst = int(np.argmax(deviation)) if deviation.size else 0
+    passed = (n_outside == 0) if passed is None else passed
+    if passed and not keep_arrays:  # a passing variable's points are not kept: memory
+        time = reference = result = lower = upper = _NO_POINTS
     return VariableReport(
-        name=name, column=column,
-        passed=(n_outside == 0) if passed is None else passed,
+        name=name, column=column, passed=passed,
         max_deviation=float(deviation[worst]) if deviation.size else 0.0,
-        time_of_max_deviation=float(time[worst]) if deviation.size else float("nan"),
-        n_points=int(time.size), n_outside=n_outside,
-        first_outside_time=float(time[np.argmax(outside)]) if n_outside else None,
+        time_of_max_deviation=time_of_worst,
+        n_points=int(deviation.size), n_outside=n_outside,
+        first_outside_time=first_outside if n_outside else None,
         detail=detail, time=time, reference=reference, result=result, lower=lower, upper=upper)
 
 
-def _tolerance(result: Trace, reference: Trace, mapping, method: ToleranceMethod, window):
+def _tolerance(result: Trace, reference: Trace, mapping, method: ToleranceMethod, window, keep):
     ref_time = reference.time[window]
     kind, rows = _align(result.time, ref_time)
     reports = []
@@ -406,7 +415,7 @@ def _tolerance(result: Trace, reference: Trace, mapping, method: ToleranceMethod
         atol = _lookup(method.atol_by_variable, name, column, method.atol)
         allowed = atol + rtol * np.abs(ref)
         reports.append(_summary(name, column, ref_time, ref, res, ref - allowed, ref + allowed,
-                                f"rtol={rtol:g}, atol={atol:g}"))
+                                f"rtol={rtol:g}, atol={atol:g}", keep_arrays=keep))
     return kind, reports
 
 
@@ -414,30 +423,35 @@ def _range_extrema(values: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     """min and max of ``values[lo[i]:hi[i]]`` for every i (+inf / -inf when empty).
 
     A sparse table answers each query with two overlapping power-of-two
-    blocks, so all queries cost O(n log n) vectorised work.
+    blocks, so all queries cost O(n log n) vectorised work.  The table is
+    built one level at a time and each level's queries are answered before
+    the next is built, so memory stays at two levels (4 n values), not log n.
     """
     n = values.size
-    minima, maxima = [values], [values]
-    span = 1
-    while 2 * span <= n:
-        minima.append(np.minimum(minima[-1][:-span], minima[-1][span:]))
-        maxima.append(np.maximum(maxima[-1][:-span], maxima[-1][span:]))
-        span *= 2
     length = hi - lo
     empty = length <= 0
-    level = np.zeros(lo.size, dtype=int)
+    level = np.full(lo.size, -1)
     level[~empty] = np.floor(np.log2(length[~empty])).astype(int)
     out_min = np.full(lo.size, np.inf)
     out_max = np.full(lo.size, -np.inf)
-    for k in np.unique(level[~empty]):
-        sel = (~empty) & (level == k)
-        a, b = lo[sel], hi[sel] - (1 << k)
-        out_min[sel] = np.minimum(minima[k][a], minima[k][b])
-        out_max[sel] = np.maximum(maxima[k][a], maxima[k][b])
+    minima, maxima = values, values
+    k, span = 0, 1
+    top = int(level.max()) if level.size else -1
+    while k <= top:
+        sel = np.flatnonzero(level == k)
+        if sel.size:
+            a, b = lo[sel], hi[sel] - span
+            out_min[sel] = np.minimum(minima[a], minima[b])
+            out_max[sel] = np.maximum(maxima[a], maxima[b])
+        if 2 * span > n:
+            break
+        minima = np.minimum(minima[:-span], minima[span:])
+        maxima = np.maximum(maxima[:-span], maxima[span:])
+        k, span = k + 1, 2 * span
     return out_min, out_max
 
 
-def _tube(result: Trace, reference: Trace, mapping, method: TubeMethod, start, stop):
+def _tube(result: Trace, reference: Trace, mapping, method: TubeMethod, start, stop, keep):
     inside = (result.time >= start) & (result.time <= stop)
     time = result.time[inside]
     ref_time = reference.time
@@ -465,7 +479,7 @@ def _tube(result: Trace, reference: Trace, mapping, method: TubeMethod, start, s
         detail = (f"tol={tol:g}: half-width {half_width:.3g} s, half-height {half_height:.3g}"
                   + (f" (nominal {nominal:g})" if nominal else ""))
         reports.append(_summary(name, column, time, ref, result.column(column)[inside],
-                                lower, upper, detail))
+                                lower, upper, detail, keep_arrays=keep))
     return reports
 
 
@@ -480,7 +494,7 @@ def _band_width(y_band: np.ndarray, width: str, fraction: float) -> float:
     return fraction * (high - low)
 
 
-def _band(result: Trace, reference: Trace, mapping, method: BandMethod, start, stop):
+def _band(result: Trace, reference: Trace, mapping, method: BandMethod, start, stop, keep):
     from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
     t_band = np.linspace(start, stop, method.samples)
@@ -499,9 +513,16 @@ def _band(result: Trace, reference: Trace, mapping, method: BandMethod, start, s
         share_inside = 1.0 - n_out / time.size if time.size else 0.0
         detail = (f"w={w:.3g} ({method.width}, fraction {fraction:g}); "
                   f"{100 * share_inside:.1f}% inside, need {100 * method.pass_fraction:g}%")
+        # the share rule lets 10 % of the samples lie anywhere; a non-finite one fails outright
+        not_finite = ~np.isfinite(res)
+        if not_finite.any():
+            first = int(np.argmax(not_finite))
+            detail += (f"; FAIL: {int(np.count_nonzero(not_finite))} non-finite result value(s), "
+                       f"first {res[first]!r} at t = {time[first]:.9g} s")
         reports.append(_summary(name, column, time, np.interp(time, reference.time, ref_all),
                                 res, lower, upper, detail,
-                                passed=time.size > 0 and share_inside >= method.pass_fraction))
+                                passed=(time.size > 0 and share_inside >= method.pass_fraction
+                                        and not not_finite.any()), keep_arrays=keep))
     return reports
 
 
@@ -520,7 +541,7 @@ def _coverage(result: Trace, reference: Trace) -> list[str]:
 
 def compare_traces(result: Trace, reference: Trace, *, method: Method = ToleranceMethod(),
                    variables: Sequence[str] | None = None,
-                   prefix: str | None = None) -> ValidationReport:
+                   prefix: str | None = None, keep_arrays: bool = True) -> ValidationReport:
     """Compare ``result`` with ``reference`` variable by variable.
 
     Parameters
@@ -534,6 +555,11 @@ def compare_traces(result: Trace, reference: Trace, *, method: Method = Toleranc
         Reference columns to check; all by default.
     prefix : str, optional
         Instance name: reference ``q1`` is matched to result ``{prefix}.q1``.
+    keep_arrays : bool, optional
+        Keep the compared points (``time``, ``reference``, ... of each
+        VariableReport) of passing variables too; with False only failed
+        variables keep them (for plots), so memory stays at about one
+        variable's points beyond the two traces.  True by default.
 
     Returns
     -------
@@ -571,14 +597,14 @@ def compare_traces(result: Trace, reference: Trace, *, method: Method = Toleranc
     coverage = _coverage(result, reference)
     if isinstance(method, ToleranceMethod):
         window = (reference.time >= start) & (reference.time <= stop)
-        alignment, reports = _tolerance(result, reference, mapping, method, window)
+        alignment, reports = _tolerance(result, reference, mapping, method, window, keep_arrays)
         if alignment == "interpolated":
             _log.info("time grids differ: the result is interpolated linearly onto the "
                       "reference times")
     elif isinstance(method, TubeMethod):
-        alignment, reports = "result times", _tube(result, reference, mapping, method, start, stop)
+        alignment, reports = "result times", _tube(result, reference, mapping, method, start, stop, keep_arrays)
     elif isinstance(method, BandMethod):
-        alignment, reports = "result times", _band(result, reference, mapping, method, start, stop)
+        alignment, reports = "result times", _band(result, reference, mapping, method, start, stop, keep_arrays)
     else:
         raise TypeError(f"method must be ToleranceMethod, TubeMethod or BandMethod, "
                         f"got {type(method).__name__}")
@@ -588,7 +614,7 @@ def compare_traces(result: Trace, reference: Trace, *, method: Method = Toleranc
 
 def validate_files(result_path: str | Path, reference_path: str | Path, *,
                    method: Method = ToleranceMethod(), variables: Sequence[str] | None = None,
-                   prefix: str | None = None) -> ValidationReport:
+                   prefix: str | None = None, keep_arrays: bool = True) -> ValidationReport:
     """:func:`compare_traces` on two CSV files (see :func:`cosim.crosscheck.read_csv`).
 
     Raises :class:`~cosim.master.errors.ConfigError` naming the file for unreadable
@@ -598,7 +624,7 @@ def validate_files(result_path: str | Path, reference_path: str | Path, *,
     reference = read_csv(reference_path)
     try:
         return compare_traces(result, reference, method=method, variables=variables,
-                              prefix=prefix)
+                              prefix=prefix, keep_arrays=keep_arrays)
     except ConfigError as exc:
         raise ConfigError(str(exc), source=f"{result_path} vs {reference_path}") from exc
 
