@@ -489,3 +489,99 @@ def test_band_flags_the_same_samples_as_fmpy_validate_signal(offset_from, offset
                             method=BandMethod())
     assert report.variables[0].n_outside == fmpy_outside
     assert fmpy_outside > 0  # the comparison is not vacuous
+
+
+# ------------------------------------------------------------------------------ issue 9
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_band_fails_on_a_non_finite_value_even_inside_the_share(tmp_path, capsys, bad):
+    reference = sine_trace()
+    result, _ = bumped(sine_trace(prefix="plant."), "plant.q1", at=4.0, size=0.0)
+    values = result.values.copy()
+    values[np.argmin(np.abs(TIME - 4.0)), 0] = bad  # one sample of 2001: 99.95 % inside
+    result = Trace(time=result.time, names=result.names, values=values)
+    report = compare_traces(result, reference, method=BandMethod())
+    q1 = report.variables[0]
+    assert not q1.passed and not report.passed
+    assert "non-finite result value(s)" in q1.detail and "t = 4 s" in q1.detail
+    assert report.variables[1].passed
+    write_csv(tmp_path / "res.csv", result)
+    write_csv(tmp_path / "ref.csv", reference)
+    assert run_cli(tmp_path / "res.csv", tmp_path / "ref.csv", "--method", "band") == 1
+    out = capsys.readouterr().out
+    assert "FAILED: 1 of 2" in out and "non-finite" in out
+
+
+@pytest.mark.parametrize("plot_dir, message", [
+    ("/dev/null", "exists and is not a folder"),
+    ("/proc/rnfc-cosim-plots", "cannot be written"),
+])
+def test_plot_to_a_bad_folder_exits_2_before_comparing(trace_files, capsys, plot_dir, message):
+    assert run_cli(trace_files["bad"], trace_files["ref"], "--plot", plot_dir) == 2
+    captured = capsys.readouterr()
+    assert "--plot" in captured.err and message in captured.err and "Traceback" not in captured.err
+    assert "method:" not in captured.out  # refused before the comparison
+
+
+def test_plot_to_a_file_exits_2(trace_files, capsys, tmp_path):
+    target = tmp_path / "plots"
+    target.write_text("not a folder")
+    assert run_cli(trace_files["bad"], trace_files["ref"], "--plot", target) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_reports_keep_points_of_failed_variables_only_when_asked(trace_files):
+    report = compare_traces(read_csv(trace_files["bad"]), read_csv(trace_files["ref"]),
+                            keep_arrays=False)
+    q1, q2 = report.variables
+    assert q1.passed and q1.time.size == 0 and q1.n_points == TIME.size
+    assert not q2.passed and q2.time.size == TIME.size and q2.upper.size == TIME.size
+    full = compare_traces(read_csv(trace_files["bad"]), read_csv(trace_files["ref"]))
+    assert full.variables[0].time.size == TIME.size
+    assert full.variables[0].max_deviation == q1.max_deviation
+
+
+def test_reader_parses_in_chunks_with_blank_lines(tmp_path, monkeypatch):
+    import cosim.traces.crosscheck as crosscheck
+
+    monkeypatch.setattr(crosscheck, "READ_CHUNK_ROWS", 7)
+    rows = "\n".join(f"{i * 0.1!r},{i}" + ("\n" if i % 5 == 0 else "") for i in range(40))
+    path = tmp_path / "t.csv"
+    path.write_text('"time","x"\n' + rows + "\n\n")
+    trace = read_csv(path)
+    assert trace.n_samples == 40 and trace.column("x").tolist() == list(map(float, range(40)))
+    path.write_text('"time","x"\n' + "\n".join(f"{i},{i}" for i in range(20)) + "\n21,1,2\n")
+    with pytest.raises(ConfigError, match="bad data row|fields"):
+        read_csv(path)
+
+
+def test_validation_memory_stays_near_the_numeric_size_of_the_traces(tmp_path):
+    """A 200,000-row trace: the peak Python/numpy allocation is a small multiple of the data.
+
+    Before chunked reading the file's text was held beside its array and every variable's
+    report kept five arrays: the peak was 7.3 x the numeric size here, for every method
+    (measured); now 2.2 (tolerance), 2.7 (band) and 3.6 (tube: its envelope needs a few
+    arrays of the result's length per variable).
+    """
+    import tracemalloc
+
+    from cosim.traces.validation import validate_files
+
+    rows, names = 200_000, ("a", "b", "c", "d")
+    time = np.linspace(0.0, 1.0, rows)
+    reference = Trace.from_columns(time, {name: np.sin((k + 1) * time) for k, name in enumerate(names)})
+    for label, trace in (("ref", reference), ("res", reference)):
+        with open(tmp_path / f"{label}.csv", "w") as stream:
+            stream.write('"time",' + ",".join(f'"{n}"' for n in names) + "\n")
+            np.savetxt(stream, np.column_stack([trace.time, trace.values]), delimiter=",", fmt="%.17g")
+    numeric = 2 * rows * (len(names) + 1) * 8  # both traces as float64
+    for method, limit in ((ToleranceMethod(), 3.0), (BandMethod(), 3.5), (TubeMethod(), 4.5)):
+        tracemalloc.start()
+        try:
+            report = validate_files(tmp_path / "res.csv", tmp_path / "ref.csv", method=method,
+                                    keep_arrays=False)
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        assert report.passed
+        assert peak < limit * numeric, f"{method.name}: peak {peak / numeric:.2f} x the numeric size"
