@@ -1,8 +1,20 @@
-"""Shared pytest fixtures and the CI guard."""
+"""Shared pytest fixtures, the CI guard, and a temporary directory of the session's own.
+
+Every process the tests start (and this one) puts its temporary files, in particular
+the master's ``cosim-fmus-*`` extraction folders, into one folder made for the session
+(``TMPDIR``); pytest's own ``tmp_path`` folders stay where they always are.  At the end
+the session lists and removes whatever extraction folder a process left behind (a
+child killed on purpose, say), so a test run leaves none; ``tests/test_leaks.py``
+checks that no command leaves one in the first place.
+"""
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import signal
+import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -18,6 +30,46 @@ def running_in_ci() -> bool:
     or ``CI=0`` included, and an unset CI mean a local run.
     """
     return os.environ.get("CI", "").strip().lower() in CI_VALUES
+
+
+_SESSION_TMP: list[Path] = []
+
+
+def pytest_configure(config):
+    if _SESSION_TMP:
+        return
+    # pytest's tmp_path root stays in the usual place (it keeps the last three runs)
+    os.environ.setdefault("PYTEST_DEBUG_TEMPROOT", tempfile.gettempdir())
+    session_tmp = Path(tempfile.mkdtemp(prefix="rnfc-cosim-test-tmp-"))
+    _SESSION_TMP.append(session_tmp)
+    os.environ["TMPDIR"] = str(session_tmp)
+    tempfile.tempdir = None  # re-read TMPDIR
+    # registered before any extraction folder's own clean-up, so it runs after it
+    atexit.register(shutil.rmtree, session_tmp, True)
+
+
+def _own_extraction_root() -> str | None:
+    from cosim.master import archive
+
+    return archive._EXTRACT_ROOT[0] if archive._EXTRACT_ROOT else None
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if not _SESSION_TMP:
+        return
+    own = _own_extraction_root()
+    leftovers = sorted(path for path in _SESSION_TMP[0].glob("cosim-fmus-*") if str(path) != own)
+    for path in leftovers:
+        shutil.rmtree(path, ignore_errors=True)
+    session.config._cosim_leftovers = [path.name for path in leftovers]
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    leftovers = getattr(config, "_cosim_leftovers", [])
+    if leftovers:
+        terminalreporter.write_line(
+            f"removed {len(leftovers)} extraction folder(s) that test processes left behind "
+            f"(killed children?): {', '.join(leftovers)}", yellow=True)
 
 
 @pytest.fixture(scope="session")

@@ -315,6 +315,10 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
                     runs[index] = _finish(handle.get(), bar, failure_level)
             except KeyboardInterrupt:
                 raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
+            # let the workers exit normally, so that they delete their extracted FMUs (the
+            # with-block's terminate() would kill them with SIGTERM before any clean-up)
+            pool.close()
+            pool.join()
     finally:
         if bar is not None:
             bar.close()

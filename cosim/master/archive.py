@@ -30,7 +30,7 @@ from pathlib import Path
 from .errors import ConfigError
 
 __all__ = ["DEFAULT_MAX_EXTRACTED_BYTES", "MAX_EXTRACTED_BYTES_KEY", "unsafe_member_reason",
-           "validate_limits", "extracted_fmu",
+           "validate_limits", "extracted_fmu", "remove_stale_extractions", "STALE_EXTRACTION_AGE",
            "check_archive", "check_model_identifier", "extract_archive", "library_path"]
 
 #: default cap on the bytes one FMU may extract to (1 GiB; this project's FMUs take < 1 MB)
@@ -200,9 +200,55 @@ _EXTRACTED: dict[tuple[str, str | None], str] = {}
 _EXTRACT_ROOT: list[str] = []
 
 
+#: extraction folders of processes that died without cleaning up (SIGKILL, a crash) are
+#: removed by a later process once they are this old (s) and their process is gone
+STALE_EXTRACTION_AGE = 600.0
+_ROOT_PREFIX = "cosim-fmus-"
+
+
 def _remove_extractions(root: str, owner: int) -> None:
     if os.getpid() == owner:  # a forked child inherits the handlers, not the folder
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # someone else's process: alive
+    return True
+
+
+def remove_stale_extractions(directory: str | os.PathLike | None = None) -> list[Path]:
+    """Delete ``cosim-fmus-<pid>-*`` folders whose process is gone and that are old enough.
+
+    A process killed with SIGKILL (or crashing) runs no clean-up; the next master that
+    extracts an FMU removes what it left, once older than :data:`STALE_EXTRACTION_AGE`.
+    Returns the folders removed.
+    """
+    import time
+
+    removed = []
+    base = Path(directory if directory is not None else tempfile.gettempdir())
+    now = time.time()
+    try:
+        candidates = list(base.glob(_ROOT_PREFIX + "*"))
+    except OSError:
+        return removed
+    for folder in candidates:
+        pid_text = folder.name[len(_ROOT_PREFIX):].split("-", 1)[0]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid():
+            continue
+        try:
+            old = now - folder.stat().st_mtime > STALE_EXTRACTION_AGE
+        except OSError:
+            continue
+        if old and folder.is_dir() and not _process_exists(int(pid_text)):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
 
 
 def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -> str:
@@ -214,9 +260,10 @@ def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -
     was imported from see the same resources folder every time.  The extraction
     follows the rules of :mod:`cosim.master.archive` (at most `max_extracted_bytes`).
 
-    The folder is deleted when the process exits: from atexit, and from a
-    multiprocessing finalizer, which a pool worker runs when it exits normally (it does
-    not run atexit handlers when it was forked).
+    The folder, ``cosim-fmus-<pid>-*`` in the temporary directory, is deleted when the
+    process exits: from atexit, and from a multiprocessing finalizer, which a pool worker
+    runs when it exits normally (it does not run atexit handlers when it was forked).  A
+    process that was killed leaves it; :func:`remove_stale_extractions` deletes it later.
     """
     key = (str(path), sha256)
     directory = _EXTRACTED.get(key)
@@ -224,7 +271,8 @@ def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -
         if not _EXTRACT_ROOT:
             from multiprocessing import util
 
-            root = tempfile.mkdtemp(prefix="cosim-fmus-")
+            remove_stale_extractions()
+            root = tempfile.mkdtemp(prefix=f"{_ROOT_PREFIX}{os.getpid()}-")
             _EXTRACT_ROOT.append(root)
             atexit.register(_remove_extractions, root, os.getpid())
             util.Finalize(None, _remove_extractions, args=(root, os.getpid()), exitpriority=0)
