@@ -40,7 +40,8 @@ def refused(tmp_path, capsys, config, *fragments, extra=()):
     assert "Traceback" not in err
     for fragment in fragments:
         assert fragment in err, f"{fragment!r} not in {err!r}"
-    assert not out.exists()
+    # the output folder is made (and probed) before the FMUs initialise; nothing is written
+    assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
     return err
 
 

@@ -329,10 +329,10 @@ def build_fmu(spec: FmuSpec, out_dir: Path, *, force: bool = False, python: str 
         if (bundle / f"{_SHARED_MODULE}.py").exists():
             raise RuntimeError(f"fmu_src must not contain a module named {_SHARED_MODULE!r}")
         shutil.copy2(sources[f"{_SHARED_PACKAGE}/{_SHARED_MODULE}.py"], bundle / f"{_SHARED_MODULE}.py")
-        # The adapter goes into the bundle; the slave module is a one-class stub. pythonfmu
+        # The adapter goes into the bundle; the slave module only imports its class. pythonfmu
         # 0.7.0 re-executes the slave module on every instantiate and leaks the classes it
-        # finds (findClass never releases the MRO list), so that module must stay tiny and
-        # define its class once.
+        # finds (findClass never releases the MRO list) and what it compiles, so that module
+        # must stay tiny and define no class (docs/loading-and-limits.md).
         adapter_name = Path(spec.adapter_module).stem
         (bundle / f"{adapter_name}.py").write_text(slave_text, encoding="utf-8")
         script = staging / f"{module}.py"
