@@ -158,3 +158,33 @@ def test_rss_over_2000_instantiate_free_cycles(built_fmus):
     gc.collect()
     per_cycle = (rss_kib() - start) / 2000
     assert per_cycle < 7.5, f"RSS grew {per_cycle:.2f} KiB per instantiate/free cycle"
+
+
+def _extract_then_wait(fmu: str) -> str:
+    """Pool task: extract an FMU, then wait to be terminated."""
+    directory = archive.extracted_fmu(Path(fmu), None, max_extracted_bytes=archive.DEFAULT_MAX_EXTRACTED_BYTES)
+    Path(directory, "..", "..", "extracted.flag").resolve().write_text(directory)
+    time.sleep(300)
+    return directory
+
+
+def test_terminated_pool_workers_leave_no_extraction_folder(built_fmus, tmp_path, monkeypatch):
+    """Ctrl-C or an error makes the pool terminate() its workers (SIGTERM); they clean up first."""
+    import multiprocessing
+
+    from cosim.experiments.runner import _worker_started
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
+    pool = multiprocessing.get_context("spawn").Pool(1, initializer=_worker_started)
+    try:
+        pool.apply_async(_extract_then_wait, (str(built_fmus["PendulumPlant"]),))
+        deadline = time.time() + 120
+        while not (temp / "extracted.flag").exists() and time.time() < deadline:
+            time.sleep(0.1)
+        assert extraction_folders(temp), "the worker did not extract the FMU"
+    finally:
+        pool.terminate()
+        pool.join()
+    assert extraction_folders(temp) == []

@@ -513,8 +513,8 @@ def test_band_fails_on_a_non_finite_value_even_inside_the_share(tmp_path, capsys
 
 
 @pytest.mark.parametrize("plot_dir, message", [
-    ("/dev/null", "exists and is not a folder"),
-    ("/proc/rnfc-cosim-plots", "cannot be written"),
+    ("/dev/null", "is a file, not a folder"),
+    ("/proc/rnfc-cosim-plots", "cannot write there"),
 ])
 def test_plot_to_a_bad_folder_exits_2_before_comparing(trace_files, capsys, plot_dir, message):
     assert run_cli(trace_files["bad"], trace_files["ref"], "--plot", plot_dir) == 2
@@ -527,7 +527,7 @@ def test_plot_to_a_file_exits_2(trace_files, capsys, tmp_path):
     target = tmp_path / "plots"
     target.write_text("not a folder")
     assert run_cli(trace_files["bad"], trace_files["ref"], "--plot", target) == 2
-    assert "exists and is not a folder" in capsys.readouterr().err
+    assert "is a file, not a folder" in capsys.readouterr().err
 
 
 def test_reports_keep_points_of_failed_variables_only_when_asked(trace_files):

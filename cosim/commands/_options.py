@@ -70,6 +70,8 @@ def prepare_output_dir(path, option: str = "--out") -> Path:
         descriptor, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
         os.close(descriptor)
         os.unlink(probe)
+    except UsageError:
+        raise
     except (OSError, ValueError) as exc:
         reason = getattr(exc, "strerror", None) or str(exc)
         raise UsageError(f"{option} {path}: cannot write there ({reason})") from None

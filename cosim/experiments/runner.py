@@ -252,6 +252,21 @@ def _case_system(system: SystemDescription, case: Case) -> SystemDescription:
     return system.with_parameters(dict(case.parameters), key=f"case {case.name}")
 
 
+def _worker_started() -> None:
+    """Pool initializer: on SIGTERM (the pool's terminate(), after Ctrl-C or an error) delete
+    this worker's extracted FMUs and exit at once, instead of dying with the folder left."""
+    import os
+    import signal
+
+    def on_sigterm(signum, frame):
+        from ..master.archive import remove_own_extractions
+
+        remove_own_extractions()
+        os._exit(128 + signum)  # no interpreter teardown inside an FMU's code
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+
+
 def _run_one(config: dict, source: str | None, case: Case) -> CaseRun:
     """Worker: build the system from its resolved configuration and co-simulate `case`."""
     from ..master.api import simulate
@@ -307,7 +322,7 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
     # sys.modules, where another build of the same FMU may already be loaded.
     context = multiprocessing.get_context("spawn")
     try:
-        with context.Pool(processes=max(1, min(jobs, len(cases)))) as pool:
+        with context.Pool(processes=max(1, min(jobs, len(cases))), initializer=_worker_started) as pool:
             pending = [(index, pool.apply_async(_run_one, (config, system.source, case)))
                        for index, case in enumerate(cases)]
             try:

@@ -30,7 +30,8 @@ from pathlib import Path
 from .errors import ConfigError
 
 __all__ = ["DEFAULT_MAX_EXTRACTED_BYTES", "MAX_EXTRACTED_BYTES_KEY", "unsafe_member_reason",
-           "validate_limits", "extracted_fmu", "remove_stale_extractions", "STALE_EXTRACTION_AGE",
+           "validate_limits", "extracted_fmu", "remove_stale_extractions", "remove_own_extractions",
+           "STALE_EXTRACTION_AGE",
            "check_archive", "check_model_identifier", "extract_archive", "library_path"]
 
 #: default cap on the bytes one FMU may extract to (1 GiB; this project's FMUs take < 1 MB)
@@ -209,6 +210,12 @@ _ROOT_PREFIX = "cosim-fmus-"
 def _remove_extractions(root: str, owner: int) -> None:
     if os.getpid() == owner:  # a forked child inherits the handlers, not the folder
         shutil.rmtree(root, ignore_errors=True)
+
+
+def remove_own_extractions() -> None:
+    """Delete this process's extraction folder now (for a process about to ``os._exit``)."""
+    if _EXTRACT_ROOT:
+        _remove_extractions(_EXTRACT_ROOT[0], os.getpid())
 
 
 def _process_exists(pid: int) -> bool:
