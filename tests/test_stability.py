@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from cosim.traces.crosscheck import case_paths, read_case
-from cosim.traces.generators import CASE_NAMES, PLAYER_MODEL, case_system_data
+from cosim.traces.generators import CASE_NAMES, PLAYER_MODEL, case_definition, case_system_data
 
 from trace_support import build_player
 
@@ -42,6 +42,10 @@ def case_configs(built_fmus, tmp_path_factory):
         if inputs.exists():
             fmus[PLAYER_MODEL] = build_player(inputs, work, tag=name)
         data = case_system_data(read_case(REFERENCE_DIR, name).provenance.settings, fmus)
+        if case_definition(name).kind == "closed-loop":
+            # what is tested is the child's start and exit with these FMUs, not the 20 s run
+            # (checked against the reference elsewhere): 1 s keeps 20 repeats near a minute
+            data["experiment"]["stop_time"] = min(data["experiment"]["stop_time"], 1.0)
         path = work / f"{name}.json"
         path.write_text(json.dumps(data), encoding="utf-8")
         configs[name] = path
