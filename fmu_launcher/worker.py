@@ -211,9 +211,11 @@ class Worker:
             with open(os.path.join(resources, "slavemodule.txt"), encoding="utf-8") as stream:
                 module_name = stream.readline().strip()
             module = __import__(module_name)
-            classes = [value for value in vars(module).values()
-                       if isinstance(value, type) and issubclass(value, Fmi2Slave)
-                       and value.__module__ == module_name]
+            slaves = [value for value in vars(module).values()
+                      if isinstance(value, type) and issubclass(value, Fmi2Slave)]
+            classes = [value for value in slaves if value.__module__ == module_name]
+            if not classes:  # cosim.fmus.build's slave module imports its one class
+                classes = list(dict.fromkeys(slaves))
             if len(classes) != 1:
                 raise ImportError(f"{module_name} defines {len(classes)} Fmi2Slave classes, not one")
             self.slave = classes[0](instance_name=name, resources=resources, visible=bool(visible))
