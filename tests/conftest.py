@@ -36,6 +36,15 @@ _SESSION_TMP: list[Path] = []
 
 
 def pytest_configure(config):
+    """Give the test process (and so its children) Python's own SIGINT handling, and the
+    session its own temporary folder (module docstring).
+
+    A shell starts background jobs with SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler; the Ctrl-C tests would then pass or fail by how the suite
+    was started rather than by what the code does.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     if _SESSION_TMP:
         return
     # pytest's tmp_path root stays in the usual place (it keeps the last three runs)
@@ -82,14 +91,3 @@ def built_fmus(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("fmus")
     return build_fmus(out, force=True)
-
-
-def pytest_configure(config):
-    """Give the test process (and so its children) Python's own SIGINT handling.
-
-    A shell starts background jobs with SIGINT ignored, and Python then installs no
-    KeyboardInterrupt handler; the Ctrl-C tests would then pass or fail by how the suite
-    was started rather than by what the code does.
-    """
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
