@@ -41,7 +41,8 @@ def refused(tmp_path, capsys, config, *fragments, extra=()):
     for fragment in fragments:
         assert fragment in err, f"{fragment!r} not in {err!r}"
     # the output folder is made (and probed) before the FMUs initialise; nothing is written
-    assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
+    left = [path.name for path in out.iterdir() if path.name != ".cosim.lock"] if out.exists() else []
+    assert not left, left
     return err
 
 

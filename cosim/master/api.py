@@ -194,6 +194,12 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
             try:
                 outcome = _execute(system, observers=[stream, *observers], progress=progress,
                                    signals=RUN_SIGNALS)
+            except ConfigError:
+                # an FMU refused its parameters (ParameterError): a bad configuration, so
+                # nothing is left described as a run
+                stream.discard()
+                (out / "run.json").unlink(missing_ok=True)
+                raise
             finally:
                 try:
                     stream.close()

@@ -31,6 +31,7 @@ from .errors import ConfigError
 
 __all__ = ["DEFAULT_MAX_EXTRACTED_BYTES", "MAX_EXTRACTED_BYTES_KEY", "unsafe_member_reason",
            "validate_limits", "extracted_fmu", "remove_stale_extractions", "remove_own_extractions",
+           "reset_pythonfmu_state_at_exit",
            "STALE_EXTRACTION_AGE",
            "check_archive", "check_model_identifier", "extract_archive", "library_path"]
 
@@ -288,3 +289,42 @@ def extracted_fmu(path: Path, sha256: str | None, *, max_extracted_bytes: int) -
         directory = str(target)
         _EXTRACTED[key] = directory
     return directory
+
+
+#: pythonfmu libraries whose process-wide state is reset when this interpreter exits
+_PYTHONFMU_LIBRARIES: set[str] = set()
+
+
+def _reset_pythonfmu_state(library: str) -> None:
+    """Call a loaded pythonfmu library's ``finalizePythonInterpreter`` (see below)."""
+    import ctypes
+
+    try:
+        handle = ctypes.CDLL(library, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
+    except OSError:
+        return  # unloaded: its destructors have run, nothing is left to reset
+    handle.finalizePythonInterpreter()
+
+
+def reset_pythonfmu_state_at_exit(dll, library: str) -> None:
+    """For an FMU made by pythonfmu 0.7.0, reset its wrapper's state from Python's atexit.
+
+    pythonfmu 0.7.0's C wrapper keeps a static ``shared_ptr<PyState>`` and clears it again
+    from an ELF destructor at process exit, after the C++ static destructors destroyed it:
+    a use-after-free that valgrind shows every time and that aborted hosts ("corrupted
+    double-linked list") depending on heap layout.  Calling the library's exported
+    ``finalizePythonInterpreter`` from atexit, while the runtime is intact, empties it
+    first (this project's own FMUs do the same from inside, fmu_common/fmi_base.py); here
+    the master does it for every pythonfmu FMU it loads, foreign ones included.
+    """
+    import atexit
+    import sys
+
+    if not sys.platform.startswith("linux") or library in _PYTHONFMU_LIBRARIES:
+        return
+    try:
+        getattr(dll, "finalizePythonInterpreter")
+    except AttributeError:
+        return  # not a pythonfmu library
+    _PYTHONFMU_LIBRARIES.add(library)
+    atexit.register(_reset_pythonfmu_state, library)

@@ -178,45 +178,6 @@ def _shared_logger():
     return _SHARED_LOGGER[0]
 
 
-#: pythonfmu libraries whose process-wide state is reset when this interpreter exits
-_PYTHONFMU_LIBRARIES: set[str] = set()
-
-
-def _reset_pythonfmu_state(library: str) -> None:
-    """Call a loaded pythonfmu library's ``finalizePythonInterpreter`` (see below)."""
-    import os
-
-    try:
-        handle = ctypes.CDLL(library, mode=os.RTLD_NOLOAD | os.RTLD_NOW)
-    except OSError:
-        return  # unloaded: its destructors have run, nothing is left to reset
-    handle.finalizePythonInterpreter()
-
-
-def _reset_pythonfmu_state_at_exit(dll, library: str) -> None:
-    """For an FMU made by pythonfmu 0.7.0, reset its wrapper's state from Python's atexit.
-
-    pythonfmu 0.7.0's C wrapper keeps a static ``shared_ptr<PyState>`` and clears it again
-    from an ELF destructor at process exit, after the C++ static destructors destroyed it:
-    a use-after-free that valgrind shows every time and that aborted hosts ("corrupted
-    double-linked list") depending on heap layout.  Calling the library's exported
-    ``finalizePythonInterpreter`` from atexit, while the runtime is intact, empties it
-    first (this project's own FMUs do the same from inside, fmu_common/fmi_base.py); here
-    the master does it for every pythonfmu FMU it loads, foreign ones included.
-    """
-    import atexit
-    import sys
-
-    if not sys.platform.startswith("linux") or library in _PYTHONFMU_LIBRARIES:
-        return
-    try:
-        getattr(dll, "finalizePythonInterpreter")
-    except AttributeError:
-        return  # not a pythonfmu library
-    _PYTHONFMU_LIBRARIES.add(library)
-    atexit.register(_reset_pythonfmu_state, library)
-
-
 _GETTERS = {"Real": "fmi2GetReal", "Integer": "fmi2GetInteger", "Enumeration": "fmi2GetInteger",
             "Boolean": "fmi2GetBoolean", "String": "fmi2GetString"}
 _SETTERS = {"Real": "fmi2SetReal", "Integer": "fmi2SetInteger", "Enumeration": "fmi2SetInteger",
@@ -241,7 +202,7 @@ class FMUSlave(Slave):
         super().__init__(name, model)
         from fmpy.fmi2 import FMU2Slave
 
-        from .archive import library_path
+        from .archive import library_path, reset_pythonfmu_state_at_exit
 
         # checked before fmpy's dlopen runs any of the library's code (ConfigError otherwise)
         library = library_path(unzip_dir, model.model_identifier, fmu=fmu_path or unzip_dir)
@@ -254,7 +215,7 @@ class FMUSlave(Slave):
         self._functions = self._fmu._functions
         self._component = None
         self._callbacks = None
-        _reset_pythonfmu_state_at_exit(self._fmu.dll, library)
+        reset_pythonfmu_state_at_exit(self._fmu.dll, library)
 
     def _make_callbacks(self):
         from fmpy import calloc, free
