@@ -9,18 +9,20 @@ bad name or a bad setting.  Reading a TOML file into one is :mod:`cosim.master.l
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from .archive import DEFAULT_MAX_EXTRACTED_BYTES, validate_limits
 from .errors import ConfigError, did_you_mean as _did_you_mean
+from .timing import MAX_BASE_STEPS, finite_number, multiple_of
 from .model_info import ModelInfo, VariableInfo, coerce_start as _coerce_start, parse_value, read_model_info
 
 __all__ = [
     "ALGORITHMS", "NUMERIC_TYPES", "InstanceSpec", "Connection", "SystemDescription",
     "validate_experiment", "validate_instances", "validate_connections", "validate_record",
+    "validate_limits", "MAX_BASE_STEPS",
 ]
 
 #: the coupling algorithms the master implements
@@ -29,8 +31,6 @@ ALGORITHMS = ("jacobi", "gauss-seidel")
 #: FMI 2.0 types the master can exchange and record (String can only be set as a start value)
 NUMERIC_TYPES = ("Real", "Integer", "Boolean", "Enumeration")
 
-#: relative tolerance for "is a multiple of h" (floating-point input such as 0.1 / 0.0005)
-MULTIPLE_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -118,6 +118,8 @@ class SystemDescription:
         Passed to ``fmi2SetupExperiment`` when given.
     source : str or None
         Where the description came from (a file path), for messages.
+    max_extracted_bytes : int
+        The most bytes one FMU may extract to (``[limits] max_extracted_bytes``).
     """
 
     instances: tuple[InstanceSpec, ...]
@@ -132,14 +134,21 @@ class SystemDescription:
     init_max_iterations: int = 20
     tolerance: float | None = None
     source: str | None = None
+    max_extracted_bytes: int = DEFAULT_MAX_EXTRACTED_BYTES
 
     def __post_init__(self):
         self.check()
+        # start values typed by their variables: an Enumeration given by item name holds its
+        # value, a Real given as a TOML integer a float (check() proved that they convert)
+        typed = tuple(dataclasses.replace(spec, parameters=tuple(
+            (name, _coerce_start(value, spec.model.variable(name))) for name, value in spec.parameters))
+            for spec in self.instances)
+        object.__setattr__(self, "instances", typed)
 
     # -- checks -------------------------------------------------------------------------
     def validate(self) -> list[ConfigError]:
         """Every rule this description breaks, as ConfigErrors (empty when valid)."""
-        return (validate_experiment(self) + validate_instances(self)
+        return (validate_experiment(self) + validate_limits(self) + validate_instances(self)
                 + validate_connections(self) + validate_record(self))
 
     def check(self) -> None:
@@ -172,12 +181,12 @@ class SystemDescription:
     @property
     def base_step_count(self) -> int:
         """Number of base steps K; the last one is shortened when the span is not a multiple of h."""
-        count, _ = _multiple_of(self.stop_time - self.start_time, self.step_size)
+        count, _ = multiple_of(self.stop_time - self.start_time, self.step_size)
         return count
 
     @property
     def shortened_last_step(self) -> bool:
-        return not _multiple_of(self.stop_time - self.start_time, self.step_size)[1]
+        return not multiple_of(self.stop_time - self.start_time, self.step_size)[1]
 
     def resolved_order(self) -> tuple[str, ...]:
         """The stepping order for Gauss-Seidel and the initialisation sweeps.
@@ -255,12 +264,10 @@ class SystemDescription:
             here = f"{key}.{qualified_name}"
             var = _resolve_name(self, qualified_name, source=self.source, key=here)
             if not var.settable:
-                raise ConfigError(
-                    f"'{qualified_name}' has causality '{var.causality}' and variability "
-                    f"'{var.variability}'; only parameters and inputs (not constants) take "
-                    "start values", source=self.source, key=here)
+                raise ConfigError(var.start_value_refusal(qualified_name), source=self.source, key=here)
             try:
-                typed = parse_value(value, var.type) if isinstance(value, str) else _coerce_start(value, var)
+                typed = (parse_value(value, var) if isinstance(value, str) and var.type != "String"
+                         else _coerce_start(value, var))
             except ValueError as exc:
                 raise ConfigError(f"value {value!r} for '{qualified_name}' does not parse as "
                                   f"{var.type}: {exc}", source=self.source, key=here) from None
@@ -276,7 +283,8 @@ class SystemDescription:
         """
         spec = self.instance(instance)
         fmu = Path(path).resolve()
-        model = read_model_info(fmu, source=self.source, key=f"instances.{instance}.fmu")
+        model = read_model_info(fmu, source=self.source, key=f"instances.{instance}.fmu",
+                                max_extracted_bytes=self.max_extracted_bytes)
         changed = dataclasses.replace(spec, fmu=fmu, model=model, slave_class=None, python=None)
         return dataclasses.replace(self, instances=tuple(changed if s.name == instance else s
                                                          for s in self.instances))
@@ -308,6 +316,7 @@ class SystemDescription:
             experiment["tolerance"] = self.tolerance
         return {
             "experiment": experiment,
+            "limits": {"max_extracted_bytes": self.max_extracted_bytes},
             "instances": instances,
             "connections": [{"from": c.source, "to": c.target} for c in self.connections],
             "output": {"variables": list(self.recorded_variables())},
@@ -315,16 +324,8 @@ class SystemDescription:
 
 
 _REPLACEABLE = ("step_size", "stop_time", "start_time", "output_interval", "algorithm", "order",
-                "record", "init_max_iterations", "tolerance", "connections", "instances")
-
-
-def _multiple_of(span: float, step: float) -> tuple[int, bool]:
-    """(number of steps of size `step` that cover `span`, whether they fit exactly)."""
-    ratio = span / step
-    nearest = round(ratio)
-    if nearest >= 1 and abs(ratio - nearest) <= MULTIPLE_RTOL * max(1.0, abs(ratio)):
-        return int(nearest), True
-    return max(1, math.ceil(ratio)), False
+                "record", "init_max_iterations", "tolerance", "connections", "instances",
+                "max_extracted_bytes")
 
 
 def _resolve_name(system: SystemDescription, qualified_name: str, *, source: str | None,
@@ -352,7 +353,7 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
     problems = []
 
     def number(value) -> bool:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return finite_number(value)
 
     if not number(system.step_size) or system.step_size <= 0:
         problems.append(ConfigError(f"step_size must be a positive number of seconds, got "
@@ -366,11 +367,18 @@ def validate_experiment(system: SystemDescription) -> list[ConfigError]:
                                     f"got {system.stop_time!r}", source=src, key="experiment.stop_time"))
     if problems:
         return problems
+    steps = (system.stop_time - system.start_time) / system.step_size
+    if not steps <= MAX_BASE_STEPS:  # also catches inf from an overflowing span
+        problems.append(ConfigError(
+            f"the run from {system.start_time!r} s to {system.stop_time!r} s in steps of "
+            f"{system.step_size!r} s has {steps:.3g} base steps, more than the {MAX_BASE_STEPS} "
+            "the master counts exactly", source=src, key="experiment.stop_time"))
+        return problems
     if system.output_interval is not None:
         if not number(system.output_interval) or system.output_interval <= 0:
             problems.append(ConfigError(f"output_interval must be positive, got {system.output_interval!r}",
                                         source=src, key="experiment.output_interval"))
-        elif not _multiple_of(system.output_interval, system.step_size)[1]:
+        elif not multiple_of(system.output_interval, system.step_size)[1]:
             problems.append(ConfigError(
                 f"output_interval {system.output_interval!r} s is not a multiple of the step size "
                 f"h = {system.step_size!r} s", source=src, key="experiment.output_interval"))
@@ -417,8 +425,10 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
             problems.append(ConfigError("give exactly one of 'fmu' (a file) and 'python' (module:Class)",
                                         source=src, key=here))
         multiple = spec.step_multiple
-        if isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1:
-            problems.append(ConfigError(f"step_multiple must be a positive integer, got {multiple!r}",
+        if (isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1
+                or multiple > MAX_BASE_STEPS):
+            problems.append(ConfigError(f"step_multiple must be a positive integer of at most "
+                                        f"{MAX_BASE_STEPS}, got {multiple!r}",
                                         source=src, key=f"{here}.step_multiple"))
             continue
         for name, value in spec.parameters:
@@ -428,10 +438,8 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
                 problems.append(ConfigError(f"instance '{spec.name}' has no variable '{name}'"
                                             + _did_you_mean(name, spec.model.names), source=src, key=key))
             elif not var.settable:
-                problems.append(ConfigError(
-                    f"'{spec.name}.{name}' has causality '{var.causality}' and variability "
-                    f"'{var.variability}'; only parameters and inputs (not constants) take start "
-                    "values", source=src, key=key))
+                problems.append(ConfigError(var.start_value_refusal(f"{spec.name}.{name}"),
+                                            source=src, key=key))
             else:
                 try:
                     _coerce_start(value, var)
@@ -441,7 +449,7 @@ def validate_instances(system: SystemDescription) -> list[ConfigError]:
         if problems or not times_valid:
             continue
         macro = multiple * system.step_size
-        fits = _multiple_of(system.stop_time - system.start_time, macro)[1]
+        fits = multiple_of(system.stop_time - system.start_time, macro)[1]
         if not fits and not spec.model.can_handle_variable_step:
             problems.append(ConfigError(
                 f"the run of {system.stop_time - system.start_time!r} s is not a multiple of the "
