@@ -119,3 +119,52 @@ def test_second_importer_ecospy_runs_the_closed_loop(built_fmus):
     np.testing.assert_allclose(np.array(ise), trace.ise[1:], rtol=0, atol=1e-15)
     assert np.ptp(trace.state[:, 0]) > 1e-3  # the loop moved: the comparison is not vacuous
 
+
+
+def test_third_importer_libcosimpy_runs_the_closed_loop(built_fmus):
+    """libcosim (the Open Simulation Platform's C++ library, through libcosimpy) runs the loop in
+    process, Jacobi-style as it exchanges, and agrees with our master's Jacobi run.
+
+    A consistency check of the FMI wrapping and of the coupling semantics in another importer.
+    """
+    if running_in_ci():
+        import libcosimpy  # noqa: F401  (the test extra installs it; CI may not skip)
+    else:
+        pytest.importorskip("libcosimpy", reason="libcosimpy not installed")
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+
+    import cosim
+    from tests.master_fixtures import paper_system
+
+    log_output_level(CosimLogLevel.WARNING)
+    h, steps, states = 5e-4, 400, ("q1", "dq1", "q2", "dq2")
+    execution = CosimExecution.from_step_size(step_size=int(round(h * 1e9)))  # nanoseconds
+    plant = execution.add_local_slave(CosimLocalSlave(fmu_path=str(built_fmus["PendulumPlant"]),
+                                                      instance_name="plant"))
+    controller = execution.add_local_slave(CosimLocalSlave(fmu_path=str(built_fmus["RNFCController"]),
+                                                           instance_name="controller"))
+
+    def reference(slave, name):
+        return next(v.reference for v in execution.slave_variables(slave) if v.name.decode() == name)
+
+    for name in states:
+        execution.connect_real_variables(plant, reference(plant, name), controller, reference(controller, name))
+    for name in ("u1", "u2"):
+        execution.connect_real_variables(controller, reference(controller, name), plant, reference(plant, name))
+    execution.real_initial_value(controller, reference(controller, "rho"), 0.12)
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer)
+    rows = []
+    for _ in range(steps):
+        assert execution.step()
+        rows.append(observer.last_real_values(plant, [reference(plant, name) for name in states]))
+
+    system = paper_system(built_fmus).replace(stop_time=steps * h, algorithm="jacobi", output_interval=h)
+    ours = cosim.simulate(system.with_parameters({"controller.rho": 0.12}))
+    assert ours.completed, ours.error
+    expected = np.column_stack([ours[f"plant.{name}"][1:] for name in states])
+    np.testing.assert_allclose(np.array(rows), expected, rtol=0, atol=1e-12)
+    assert np.ptp(expected[:, 0]) > 1e-3  # the loop moved
