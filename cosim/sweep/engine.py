@@ -1,0 +1,477 @@
+"""Running a sweep on Dask (``dask.distributed``): a local cluster by default, or an existing one.
+
+* Each run is a task: a full co-simulation of the FMUs through the master
+  (:func:`cosim.sweep.worker.execute_run`), one task per worker thread, one thread per
+  worker process (pythonfmu FMUs run in the worker's Python, which a thread pool would
+  serialise on the GIL).
+* The FMUs are scattered by content, once per worker, and cached there by sha256; the
+  workers need the package installed, not the files.
+* A worker process that dies is retried once on another (the local cluster's scheduler
+  is started with ``distributed.scheduler.allowed-failures = 1``), then recorded as
+  ``worker_died``; a task that raises is retried once (``retries=1``), then recorded as
+  ``error``.
+* runs.csv is rewritten atomically as rows arrive; ``--resume`` submits only the runs it
+  lacks; Ctrl-C cancels what is pending and leaves runs.csv and sweep.json (``"partial"``).
+"""
+from __future__ import annotations
+
+import datetime
+import hashlib
+import logging
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from .. import __version__
+from ..master.description import SystemDescription
+from ..master.errors import ConfigError, UsageError
+from ..master.loading import load_system
+from ..master.results import atomic_write_bytes
+from . import output
+from .spec import SweepSpec, load_sweep_spec
+from .worker import (STATUS_COMPLETED, STATUS_ERROR, STATUS_FAILED, STATUS_INTERRUPTED, STATUS_WORKER_DIED,
+                     RunOutcome, RunTask, execute_run)
+
+__all__ = ["SweepResult", "run_sweep", "sweep_system", "SWEEP_FORMAT"]
+
+_log = logging.getLogger(__name__)
+
+SWEEP_FORMAT = 1
+
+#: columns the metrics need recorded (the closed loop of the paper)
+_NEEDED_COLUMNS = tuple(f"controller.{name}{j}" for name in ("e", "ise", "u", "qd") for j in (1, 2)) + (
+    "plant.q1", "plant.q2")
+
+#: at most one rewrite of runs.csv per this many seconds while runs arrive (and one at the end)
+_WRITE_EVERY = 1.0
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What :func:`run_sweep` did.
+
+    Attributes
+    ----------
+    out_dir : Path
+    status : {"completed", "partial", "interrupted"}
+        ``completed``: every run has a row (some may be failures); ``interrupted``: Ctrl-C.
+    counts : dict
+        ``planned``, ``recorded``, ``missing``, ``ran``, and one count per status.
+    files : dict
+        ``{role: Path}``.
+    wall_time : float
+        s.
+    """
+
+    out_dir: Path
+    status: str
+    counts: dict
+    files: dict
+    wall_time: float
+
+    @property
+    def completed(self) -> bool:
+        return self.status == "completed"
+
+
+def sweep_system(spec: SweepSpec, *, fmu_dir: str | Path | None = None) -> SystemDescription:
+    """The system a sweep starts from: the spec's (or the paper's), its experiment overrides applied.
+
+    Recording is every base step unless the spec sets ``output_interval`` (as ``rnfc-cosim
+    paper`` does, so that the metrics see every controller sample).
+
+    Parameters
+    ----------
+    fmu_dir : path, optional
+        Build the project's FMUs here when missing or stale and run those (as ``rnfc-cosim
+        paper --fmu-dir``); None runs the FMUs the system description names.
+    """
+    from ..experiments.runner import ensure_fmus, find_paper_config
+
+    path = spec.system_path if spec.system_path is not None else find_paper_config()
+    fmu_paths = None
+    if fmu_dir is not None:
+        built = ensure_fmus(fmu_dir)
+        fmu_paths = {"plant": built["PendulumPlant"], "controller": built["RNFCController"]}
+    system = load_system(path, fmu_paths=fmu_paths)
+    changes = {"output_interval": None, **dict(spec.experiment)}
+    try:
+        system = system.replace(**changes)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc.rule} (with the system {path})", source=spec.source,
+                          key=f"experiment.{exc.key}" if exc.key else "experiment") from None
+    if not spec.settle_time < system.stop_time:
+        raise ConfigError(f"must be below the stop time {system.stop_time:g} s, got {spec.settle_time!r}",
+                          source=spec.source, key="sweep.settle_time")
+    recorded = set(system.recorded_variables())
+    missing = [name for name in _NEEDED_COLUMNS if name not in recorded]
+    if missing:
+        raise ConfigError("the sweep's metrics need the closed loop of the paper (instances 'plant' and "
+                          "'controller'); the system does not record " + ", ".join(missing),
+                          source=spec.source, key="sweep.system")
+    return system
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    versions = {"rnfc-cosim": __version__, "python": platform.python_version()}
+    for package in ("numpy", "scipy", "fmpy", "pythonfmu", "dask", "distributed"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
+def _write_json(path: Path, content: dict) -> None:
+    import json
+
+    atomic_write_bytes(path, (json.dumps(content, indent=2, default=str) + "\n").encode("utf-8"))
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    with open(path, encoding="utf-8") as stream:
+        return json.load(stream)
+
+
+def _counts(planned: int, rows: dict, status_index: int, ran: int) -> dict:
+    counts = {"planned": planned, "recorded": len(rows), "missing": planned - len(rows), "ran": ran}
+    for status in (STATUS_COMPLETED, STATUS_FAILED, STATUS_WORKER_DIED, STATUS_ERROR):
+        counts[status] = sum(row[status_index] == status for row in rows.values())
+    return counts
+
+
+class _Cluster:
+    """A Dask client on a fresh local cluster (closed on exit) or on an existing scheduler."""
+
+    def __init__(self, *, scheduler: str | None, workers: int | None):
+        import dask
+        import distributed
+
+        self.cluster = None
+        # Dask logs its start-up and shut-down at INFO; only warnings matter to a sweep's user
+        if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+            for name in ("distributed", "dask"):
+                logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger().getEffectiveLevel()))
+        if scheduler is not None:
+            try:
+                self.client = distributed.Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError) as exc:
+                raise UsageError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+            self.description = scheduler
+        else:
+            n = workers or os.cpu_count() or 1
+            # A worker that dies costs the run one retry, not the default three.  (Dask charges
+            # a death to every task assigned to that worker, so a second death nearby can end
+            # an innocent run as worker_died too; deaths are rare, and the row says so.)
+            with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+                self.cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                        dashboard_address=None, silence_logs=logging.ERROR,
+                                                        preload=["cosim.sweep.worker"])
+            self.client = distributed.Client(self.cluster)
+            self.description = f"local cluster, {n} worker process(es)"
+        self.workers = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
+
+    def close(self) -> None:
+        for thing in (self.client, self.cluster):
+            if thing is None:
+                continue
+            try:
+                thing.close()
+            except Exception as exc:  # noqa: BLE001 - shutting down; the results are written
+                _log.debug("closing the Dask %s: %s", type(thing).__name__, exc)
+
+
+def _failure(run: int, status: str, reason: str, columns_template: dict) -> RunOutcome:
+    return RunOutcome(run=run, status=status, reason=reason,
+                      columns={name: (None if name == output.BOUND_COLUMN else math.nan) for name in columns_template})
+
+
+def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: str | None = None,
+              workers: int | None = None, samples: int | None = None, resume: bool = False,
+              fmu_dir: str | Path | None = None, progress: bool | None = None,
+              command: Sequence[str] | None = None,
+              fault: Callable[[int], None] | None = None) -> SweepResult:
+    """Run every co-simulation of a sweep on Dask and write runs.csv, sweep.json, summary.md, figures.
+
+    Parameters
+    ----------
+    spec : SweepSpec or path
+        The spec, or its TOML file (``robustness.toml`` finds the shipped study).
+    out_dir : path
+        Output folder (created).  It must not hold a sweep's runs.csv unless `resume`.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:8786``); None starts a local
+        cluster of `workers` processes and closes it at the end.
+    workers : int, optional
+        Worker processes of the local cluster (default: the CPU count).
+    samples : int, optional
+        Overrides the spec's draws per grid point.
+    resume : bool
+        Continue the sweep in `out_dir`: run only the runs runs.csv lacks.  The plan (spec,
+        samples, system, FMU contents) must be the one sweep.json recorded.
+    fmu_dir : path, optional
+        Build the project's FMUs here when missing or stale and run those.
+    progress : bool or None
+        Progress bar over the runs on stderr (None: when stderr is a terminal).
+    command : sequence of str, optional
+        The command line, recorded in sweep.json and summary.md.
+    fault : callable, optional
+        Test hook ``fault(run)`` run on the worker before each co-simulation
+        (:class:`cosim.sweep.worker.CrashWorker`); never set it in a study.
+
+    Returns
+    -------
+    SweepResult
+
+    Raises
+    ------
+    ConfigError
+        For a malformed spec or system, or a `resume` whose plan differs (nothing is run).
+    UsageError
+        For bad arguments, an existing runs.csv without `resume`, or an unreachable scheduler.
+    """
+    started = time.perf_counter()
+    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    spec_file = None
+    if not isinstance(spec, SweepSpec):
+        from .spec import find_sweep_spec
+
+        spec_file = find_sweep_spec(spec)
+        spec = load_sweep_spec(spec_file)
+    if samples is not None:
+        spec = spec.with_samples(samples)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise UsageError(f"--workers: must be an integer >= 1, got {workers!r}")
+    system = sweep_system(spec, fmu_dir=fmu_dir)
+    spec = spec.resolved(system)
+    points = spec.points()
+    values_of = {p.run: p.as_dict() for p in points}
+
+    payloads: dict[str, bytes] = {}
+    fmus: dict[str, str] = {}
+    fmu_files: dict[str, dict] = {}
+    for instance in system.instances:
+        if instance.fmu is not None:
+            content = Path(instance.fmu).read_bytes()
+            digest = hashlib.sha256(content).hexdigest()
+            payloads[digest] = content
+            fmus[instance.name] = digest
+            fmu_files[instance.name] = {"file": Path(instance.fmu).name, "sha256": digest}
+    plan_key = spec.plan_key(system, fmus)
+
+    out = Path(out_dir)
+    runs_path, manifest_path = out / "runs.csv", out / "sweep.json"
+    columns = output.run_columns(spec)
+    rows: dict[int, list[str]] = {}
+    if resume:
+        if not manifest_path.is_file() or not runs_path.is_file():
+            raise UsageError(f"--resume: {out} holds no sweep (sweep.json and runs.csv) to continue")
+        previous = _read_json(manifest_path)
+        if previous.get("plan_key") != plan_key:
+            raise ConfigError("--resume: the sweep in this folder was planned from another spec, sample "
+                              "count, system or FMU build (plan keys differ); use another --out",
+                              source=str(manifest_path), key="plan_key")
+        header, rows = output.read_runs_csv(runs_path)
+        if header != columns:
+            raise ConfigError("--resume: runs.csv has other columns than this spec gives",
+                              source=str(runs_path), key="header")
+        rows = {run: row for run, row in rows.items() if run in values_of}
+    elif runs_path.exists():
+        raise UsageError(f"{runs_path} exists: give --resume to continue that sweep, or another --out")
+
+    todo = [p.run for p in points if p.run not in rows]
+    header = {"format": SWEEP_FORMAT, "command": list(command) if command is not None else None,
+              "started_at": started_at, "spec_file": str(spec_file or spec.source),
+              "spec_sha256": (hashlib.sha256(Path(spec_file or spec.source).read_bytes()).hexdigest()
+                              if (spec_file or spec.source) else None),
+              "spec": spec.raw, "samples": spec.samples, "seed": spec.seed, "plan_key": plan_key,
+              "system": system.to_dict(), "system_source": system.source, "fmus": fmu_files,
+              "versions": _versions(), "resumed": bool(resume)}
+    status_index = columns.index("status")
+    ran = 0
+
+    def write_manifest(status: str, engine: dict, files: dict, extra: dict | None = None) -> None:
+        _write_json(manifest_path, {**header, "status": status, "partial": status != "completed",
+                                    "engine": engine, "counts": _counts(len(points), rows, status_index, ran),
+                                    "wall_time_s": time.perf_counter() - started,
+                                    "files": {role: str(Path(p).relative_to(out)) for role, p in files.items()},
+                                    **(extra or {})})
+
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {"runs": output.write_runs_csv(runs_path, columns, rows)}
+    engine = {"scheduler": scheduler or "local", "workers": None}
+    write_manifest("running", engine, files)
+
+    base_config = system.to_dict()
+    for name in fmus:
+        base_config["instances"][name].pop("fmu", None)
+    metric_template = {name: None for name in columns[columns.index(output.END_COLUMN):]}
+
+    def task(run: int, *, keep: bool, with_fault: bool) -> RunTask:
+        return RunTask(run=run, values=tuple(values_of[run].items()), config=base_config, source=system.source,
+                       fmus=fmus, settle_time=spec.settle_time, metrics=spec.metrics, keep_trace=keep,
+                       fault=fault if with_fault else None)
+
+    status = "completed"
+    bar = None
+    cluster = None
+    worst_traces = []
+    try:
+        if todo:
+            cluster = _Cluster(scheduler=scheduler, workers=workers)
+            engine = {"scheduler": scheduler or "local", "description": cluster.description,
+                      "workers": cluster.workers}
+            write_manifest("running", engine, files)
+            show = sys.stderr.isatty() if progress is None else progress
+            if show:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="run", file=sys.stderr)
+            ran = _run_tasks(cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo],
+                             payloads, rows=rows, values_of=values_of, columns=columns,
+                             template=metric_template, runs_path=runs_path, out=out, bar=bar,
+                             keep_traces=spec.keep_traces)
+        if len(rows) == len(points):
+            worst = output.worst_runs(spec, columns, rows)
+            worst_traces = _worst_traces(cluster, worst, task, payloads, out=out, keep_traces=spec.keep_traces,
+                                         scheduler=scheduler, workers=workers, rows=rows, status_index=status_index)
+        else:
+            status = "partial"
+    except KeyboardInterrupt:
+        status = "interrupted"
+        _log.warning("interrupted: %d of %d runs are written to %s; continue with --resume",
+                     len(rows), len(points), runs_path)
+    finally:
+        if bar is not None:
+            bar.close()
+        if cluster is not None:
+            cluster.close()
+        files["runs"] = output.write_runs_csv(runs_path, columns, rows)
+        if status != "completed":
+            write_manifest(status, engine, files)
+    if status != "completed":
+        return SweepResult(out_dir=out, status=status, counts=_counts(len(points), rows, status_index, ran),
+                           files={**files, "manifest": manifest_path}, wall_time=time.perf_counter() - started)
+
+    figures: dict[str, Path] = {}
+    figures["distribution"] = output.distribution_figure(spec, columns, rows, path=out / "distribution.png")
+    figures.update(output.scatter_figures(spec, columns, rows, out_dir=out))
+    if worst_traces:
+        figures["worst_case"] = output.worst_case_figure(worst_traces, path=out / "worst_case.png")
+    files.update(figures)
+    files["summary"] = output.write_summary_md(out / "summary.md", spec, columns, rows, stop_time=system.stop_time,
+                                               command=command, figures=figures)
+    files["manifest"] = manifest_path
+    write_manifest("completed", engine, files,
+                   {"worst_runs": [{"group": label, "run": run} for label, run, _, _ in worst_traces]})
+    counts = _counts(len(points), rows, status_index, ran)
+    return SweepResult(out_dir=out, status="completed", counts=counts, files=files,
+                       wall_time=time.perf_counter() - started)
+
+
+def _fmu_payloads(payloads: dict) -> dict:
+    """The task whose result is the FMUs' bytes (the identity)."""
+    return payloads
+
+
+def _payload_future(client, payloads: dict):
+    """The FMUs' bytes as a task result: fetched once by each worker from a peer, and, unlike
+    scattered data, recomputed from the scheduler's copy when the workers holding it die."""
+    return client.submit(_fmu_payloads, payloads, pure=False, key=f"rnfc-sweep-fmus-{os.urandom(4).hex()}")
+
+
+def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows: dict, values_of: dict, columns: list,
+               template: dict, runs_path: Path, out: Path, bar, keep_traces: bool) -> int:
+    """Submit `tasks`, record each outcome as it arrives; return how many rows were added."""
+    import distributed
+
+    from ..experiments.paper import write_traces
+
+    client = cluster.client
+    payload_future = _payload_future(client, payloads)
+    futures = {}
+    for item in tasks:
+        future = client.submit(execute_run, item, payload_future, retries=1, pure=False,
+                               key=f"rnfc-sweep-run-{item.run}-{os.urandom(4).hex()}")
+        futures[future.key] = (future, item.run)
+    added = 0
+    last_write = time.perf_counter()
+    try:
+        for future in distributed.as_completed([f for f, _ in futures.values()]):
+            run = futures.pop(future.key)[1]
+            try:
+                outcome = future.result()
+            except distributed.KilledWorker as exc:
+                outcome = _failure(run, STATUS_WORKER_DIED, f"the worker process died on both attempts ({exc})",
+                                   template)
+            except Exception as exc:  # noqa: BLE001 - any task error becomes that run's row
+                outcome = _failure(run, STATUS_ERROR, f"{type(exc).__name__}: {exc}".replace("\n", " / "),
+                                   template)
+            finally:
+                future.release()  # the worker may drop it: a later death of that worker costs nothing
+            if outcome.status == STATUS_INTERRUPTED:
+                continue  # Ctrl-C reached the worker first: not a result; --resume runs it again
+            if keep_traces and outcome.trace is not None:
+                write_traces(out / "traces" / f"run_{run:05d}.npz", outcome.trace)
+            rows[run] = output.format_row(outcome, values_of[run], columns)
+            added += 1
+            if outcome.status != STATUS_COMPLETED:
+                _log.info("run %d: %s: %s", run, outcome.status, outcome.reason)
+            if bar is not None:
+                bar.update(1)
+            now = time.perf_counter()
+            if now - last_write >= _WRITE_EVERY:
+                output.write_runs_csv(runs_path, columns, rows)
+                last_write = now
+    except BaseException:
+        client.cancel([f for f, _ in futures.values()], force=True)
+        raise
+    return added
+
+
+def _worst_traces(cluster, worst, task, payloads, *, out: Path, keep_traces: bool, scheduler, workers,
+                  rows: dict, status_index: int) -> list:
+    """[(group, run, samples, status)] of the worst run per group: the kept trace, else re-run on the cluster.
+
+    The re-run gives the same samples as the sweep's run (same inputs, same code); the
+    row's status is the sweep's.
+    """
+    from ..experiments.paper import read_trace
+
+    if not worst:
+        return []
+    traces = {}
+    if keep_traces:
+        for _, run in worst:
+            path = out / "traces" / f"run_{run:05d}.npz"
+            if path.is_file():
+                traces[run] = read_trace(path)
+    needed = [run for _, run in worst if run not in traces and rows[run][status_index] != STATUS_WORKER_DIED]
+    if needed:
+        own = cluster is None
+        if own:
+            cluster = _Cluster(scheduler=scheduler, workers=min(workers or os.cpu_count() or 1, len(needed)))
+        try:
+            payload_future = _payload_future(cluster.client, payloads)
+            futures = [cluster.client.submit(execute_run, task(run, keep=True, with_fault=False), payload_future,
+                                             pure=False, key=f"rnfc-sweep-worst-{run}-{os.urandom(4).hex()}")
+                       for run in dict.fromkeys(needed)]
+            for future in futures:
+                try:
+                    outcome = future.result()
+                    traces[outcome.run] = outcome.trace
+                except Exception as exc:  # noqa: BLE001 - the figure goes without that trace
+                    _log.warning("could not re-run the worst case for its trace: %s", exc)
+        finally:
+            if own:
+                cluster.close()
+    return [(label, run, traces[run], rows[run][status_index]) for label, run in worst if run in traces]
