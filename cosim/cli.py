@@ -34,6 +34,7 @@ COMMANDS = {
     "reference": "reference",
     "paper": "paper",
     "step-study": "step_study",
+    "sweep": "sweep",
 }
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
