@@ -1,0 +1,377 @@
+"""``rnfc-cosim sweep``: specs, draws, and sweeps on a local Dask cluster of 2 worker processes."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim.master.errors import ConfigError
+from cosim.sweep.spec import (METRICS, RandomFactor, draw_random_values, load_sweep_spec,
+                              sweep_spec_from_dict)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: short runs: the tests are about the engine, not the controller
+STOP_TIME = 0.4
+SETTLE_TIME = 0.2
+
+
+def _system_file(tmp_path: Path, fmus) -> Path:
+    """The paper's system description, running the test session's freshly built FMUs."""
+    text = (ROOT / "experiments" / "paper.toml").read_text()
+    text = text.replace('"../build/fmus/PendulumPlant.fmu"', json.dumps(str(fmus["PendulumPlant"])))
+    text = text.replace('"../build/fmus/RNFCController.fmu"', json.dumps(str(fmus["RNFCController"])))
+    path = tmp_path / "system.toml"
+    path.write_text(text)
+    return path
+
+
+def _spec_file(tmp_path: Path, fmus, factors: str, *, samples: int = 1, name: str = "spec.toml",
+               extra: str = "") -> Path:
+    system = _system_file(tmp_path, fmus)
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(f"""\
+        [sweep]
+        system = "{system.name}"
+        samples = {samples}
+        seed = 7
+        settle_time = {SETTLE_TIME}
+        {extra}
+        [experiment]
+        stop_time = {STOP_TIME}
+        """) + textwrap.dedent(factors))
+    return path
+
+
+def _read_rows(path: Path) -> tuple[list[str], list[dict]]:
+    with open(path, newline="") as stream:
+        reader = csv.DictReader(stream)
+        return list(reader.fieldnames), list(reader)
+
+
+_SIX_RUNS = """\
+    [grid]
+    "controller.rho" = [0.04, 0.12]
+
+    [random]
+    "plant.m1" = { relative = 0.3 }
+    "plant.disturbance_scale" = { uniform = [0.0, 2.0] }
+    "plant.q2_0" = { normal = [0.0, 0.1], clip = [-0.3, 0.3] }
+    """
+
+
+# ----------------------------------------------------------------------------- spec and draws (no FMUs)
+
+def test_draws_depend_only_on_seed_and_index():
+    factors = (RandomFactor("a.x", "uniform", low=-1.0, high=2.0),
+               RandomFactor("a.y", "normal", mean=0.0, std=1.0, clip=(-0.5, 0.5)))
+    first = [draw_random_values(factors, seed=3, sample=s) for s in range(50)]
+    # in reverse order, one at a time: the same numbers (no shared generator state)
+    again = [draw_random_values(factors, seed=3, sample=s) for s in reversed(range(50))][::-1]
+    assert first == again
+    assert draw_random_values(factors, seed=4, sample=0) != first[0]
+    xs = np.array([d["a.x"] for d in first])
+    ys = np.array([d["a.y"] for d in first])
+    assert xs.min() >= -1.0 and xs.max() <= 2.0 and len(set(xs)) == 50
+    assert ys.min() >= -0.5 and ys.max() <= 0.5 and np.any(np.abs(ys) == 0.5)  # clipping happened
+    # a factor added at the end leaves the earlier factors' draws alone
+    more = factors + (RandomFactor("a.z", "uniform", low=0.0, high=1.0),)
+    assert all(draw_random_values(more, seed=3, sample=s)["a.x"] == first[s]["a.x"] for s in range(50))
+
+
+@pytest.mark.parametrize("body, key, rule", [
+    ("[sweep]\nsamples = 0\n[grid]\n'c.x' = [1]", "sweep.samples", "integer >= 1"),
+    ("[sweep]\nsampels = 3\n[grid]\n'c.x' = [1]", "sweep.sampels", "did you mean 'samples'"),
+    ("[sweep]\nmetrics = ['ise', 'max_err']\n[grid]\n'c.x' = [1]", "sweep.metrics[1]", "unknown metric"),
+    ("[grid]\n'c.x' = []", "grid.c.x", "non-empty array"),
+    ("[random]\n'c.x' = { uniform = [2.0, 1.0] }", "random.c.x.uniform", "low < high"),
+    ("[random]\n'c.x' = { relative = 1.5 }", "random.c.x.relative", "fraction in (0, 1]"),
+    ("[random]\n'c.x' = { normal = [0.0, -1.0] }", "random.c.x.normal", "standard deviation must be > 0"),
+    ("[random]\n'c.x' = { uniform = [0, 1], relative = 0.1 }", "random.c.x", "exactly one of"),
+    ("[random]\n'c.x' = { uniform = [0, 1], clip = [0, 1] }", "random.c.x.clip", "normal draw only"),
+    ("[random]\n'c.x' = { uniforme = [0, 1] }", "random.c.x.uniforme", "did you mean 'uniform'"),
+    ("[sweep]\ngroup_by = 'c.y'\n[grid]\n'c.x' = [1]", "sweep.group_by", "must name a grid factor"),
+    ("[sweep]\nsamples = 3\n[grid]\n'c.x' = [1, 2]", "sweep.samples", "identical runs"),
+    ("[sweep]\nsystem = 'nowhere.toml'\n[grid]\n'c.x' = [1]", "sweep.system", "does not exist"),
+    ("[experiment]\nstop_time = -1\n[grid]\n'c.x' = [1]", "experiment.stop_time", "> 0 s"),
+    ("[sweep]\n[experiment]\n", "grid", "at least one factor"),
+    ("[sweeps]\n", "sweeps", "did you mean 'sweep'"),
+])
+def test_malformed_spec_names_key_and_rule(tmp_path, body, key, rule):
+    path = tmp_path / "bad.toml"
+    path.write_text(body + "\n")
+    with pytest.raises(ConfigError) as info:
+        load_sweep_spec(path)
+    assert info.value.source == str(path) and info.value.key == key, str(info.value)
+    assert rule in info.value.rule
+
+
+def test_malformed_spec_exits_2_from_the_command_line(tmp_path, capsys):
+    from cosim.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text("[random]\n'plant.m0' = { relative = 0 }\n")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "random.plant.m0.relative" in err and "fraction in (0, 1]" in err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+    (tmp_path / "broken.toml").write_text("[sweep\n")
+    assert main(["sweep", str(tmp_path / "broken.toml")]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_shipped_robustness_study_is_the_issue_s():
+    spec = load_sweep_spec("robustness.toml")  # found beside the paper's system description
+    assert Path(spec.source).name == "robustness.toml" and Path(spec.source).parent.name == "experiments"
+    assert spec.grid[0].name == "controller.rho" and spec.grid[0].values == (0.04, 0.08, 0.12)
+    assert spec.samples == 200 and spec.run_count == 600 and spec.metrics == METRICS
+    random = {f.name: f for f in spec.random}
+    assert {random[n].distribution for n in ("plant.m0", "plant.m1", "plant.l")} == {"relative"}
+    assert all(random[n].fraction == 0.3 for n in ("plant.m0", "plant.m1", "plant.l"))
+    assert (random["plant.disturbance_scale"].low, random["plant.disturbance_scale"].high) == (0.0, 2.0)
+    for name in ("plant.q1_0", "plant.q2_0"):
+        assert (random[name].low, random[name].high) == (-0.3, 0.3)
+    assert spec.experiment == (("stop_time", 20.0),)
+
+
+# ----------------------------------------------------------------------------- against the FMUs
+
+@pytest.mark.fmu
+def test_unknown_factor_variable_exits_2(built_fmus, tmp_path, capsys):
+    from cosim.cli import main
+
+    spec = _spec_file(tmp_path, built_fmus, "[grid]\n'plant.m_0' = [1.0]\n")
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(spec) in err and "grid.plant.m_0" in err and "did you mean 'm0'" in err
+    spec = _spec_file(tmp_path, built_fmus, "[random]\n'plant.disturbance' = { uniform = [0, 1] }\n")
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    assert "must be a Real variable" in capsys.readouterr().err
+    spec = _spec_file(tmp_path, built_fmus, "[random]\n'plant.dq1_0' = { relative = 0.3 }\n")
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    assert "nonzero start value" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def six_run_sweep(built_fmus, tmp_path_factory):
+    from cosim.sweep import run_sweep
+
+    tmp = tmp_path_factory.mktemp("sweep6")
+    spec = _spec_file(tmp, built_fmus, _SIX_RUNS, samples=3)
+    result = run_sweep(spec, out_dir=tmp / "out", workers=2, progress=False)
+    return spec, result
+
+
+@pytest.mark.fmu
+def test_six_runs_on_two_workers_equal_the_runs_one_at_a_time(six_run_sweep):
+    import cosim
+    from cosim.experiments.metrics import joint_metrics
+    from cosim.sweep import load_sweep_spec, sweep_system
+
+    spec_path, result = six_run_sweep
+    assert result.status == "completed" and result.counts["completed"] == 6
+    assert result.counts["planned"] == 6 and result.counts["missing"] == 0
+    header, rows = _read_rows(result.out_dir / "runs.csv")
+    assert [row["run"] for row in rows] == [str(r) for r in range(6)]
+    assert header[:3] == ["run", "status", "reason"]
+    assert header[3:7] == ["controller.rho", "plant.m1", "plant.disturbance_scale", "plant.q2_0"]
+    assert "ise_q1 [rad2 s]" in header and "max_abs_error_after_settle_q2 [rad]" in header
+    assert "peak_abs_u_q1 [N]" in header and "rms_error_q2 [rad]" in header
+
+    spec = load_sweep_spec(spec_path)
+    system = sweep_system(spec)
+    points = spec.resolved(system).points()
+    controller_step = system.step_size
+    for point, row in zip(points, rows):
+        values = point.as_dict()
+        # the factors in the row are the ones the run used, written exactly
+        assert {name: float(row[name]) for name in values} == values
+        one = cosim.simulate(system.with_parameters(values))  # one at a time, in this process
+        assert one.completed and row["status"] == "completed" and row["reason"] == ""
+        assert float(row["t_end [s]"]) == float(one.data["time"][-1]) == STOP_TIME
+        for joint in (1, 2):
+            numbers = joint_metrics(one.data, joint=joint, controller_step=controller_step,
+                                    settle_time=SETTLE_TIME)
+            assert row[f"ise_q{joint} [rad2 s]"] == repr(numbers.ise)
+            assert row[f"max_abs_error_after_settle_q{joint} [rad]"] == repr(numbers.max_abs_error_after_settle)
+            assert row[f"rms_error_q{joint} [rad]"] == repr(numbers.rms_error)
+            assert row[f"peak_abs_u_q{joint} [N]"] == repr(numbers.peak_abs_u)
+    # the levels of rho meet the same plants (draw index = run % samples)
+    for name in ("plant.m1", "plant.disturbance_scale", "plant.q2_0"):
+        assert [r[name] for r in rows[:3]] == [r[name] for r in rows[3:]]
+    m1 = [float(r["plant.m1"]) for r in rows]
+    assert all(0.35 <= v <= 0.65 for v in m1) and len(set(m1)) == 3
+
+
+@pytest.mark.fmu
+def test_sweep_writes_manifest_summary_and_figures(six_run_sweep):
+    _, result = six_run_sweep
+    out = result.out_dir
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["status"] == "completed" and manifest["partial"] is False
+    assert manifest["counts"]["completed"] == 6 and manifest["engine"]["workers"] == 2
+    assert set(manifest["fmus"]) == {"plant", "controller"}
+    assert all(len(entry["sha256"]) == 64 for entry in manifest["fmus"].values())
+    assert manifest["versions"]["distributed"] and manifest["spec"]["grid"]["controller.rho"] == [0.04, 0.12]
+    for name in ("distribution.png", "worst_case.png", "scatter_max_abs_error_after_settle.png", "summary.md"):
+        assert (out / name).stat().st_size > 1000, name
+    summary = (out / "summary.md").read_text()
+    assert "| rho = 0.04 | 3 | 3 | 0 |" in summary and "| rho = 0.12 | 3 | 3 | 0 |" in summary
+    assert "95th percentile" in summary and "below 5 % of the reference amplitude" in summary
+    assert {w["group"] for w in manifest["worst_runs"]} == {"rho = 0.04", "rho = 0.12"}
+
+
+@pytest.mark.fmu
+def test_existing_output_needs_resume_and_resume_checks_the_plan(six_run_sweep, capsys):
+    from cosim.cli import main
+
+    spec, result = six_run_sweep
+    before = (result.out_dir / "runs.csv").read_bytes()
+    assert main(["sweep", str(spec), "--out", str(result.out_dir)]) == 2
+    assert "give --resume" in capsys.readouterr().err
+    assert main(["sweep", str(spec), "--out", str(result.out_dir), "--resume", "--samples", "4"]) == 2
+    assert "plan keys differ" in capsys.readouterr().err
+    assert (result.out_dir / "runs.csv").read_bytes() == before
+
+
+@pytest.fixture(scope="module")
+def fault_sweep(built_fmus, tmp_path_factory):
+    """Four runs: 0 kills its worker on the first attempt, 1 and 3 diverge at once."""
+    from cosim.sweep import run_sweep
+    from cosim.sweep.worker import CrashWorker
+
+    tmp = tmp_path_factory.mktemp("faults")
+    spec = _spec_file(tmp, built_fmus, """\
+        [grid]
+        "plant.m0" = [1.0, 1.2]
+        "controller.rho" = [0.08, 1e-4]
+        """)
+    markers = tmp / "markers"
+    markers.mkdir()
+    result = run_sweep(spec, out_dir=tmp / "out", workers=2, progress=False,
+                       fault=CrashWorker(str(markers), once=(0,)))
+    return result, markers
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_a_failing_run_is_recorded_and_the_others_finish(fault_sweep):
+    result, _ = fault_sweep
+    assert result.status == "completed" and result.counts["recorded"] == 4
+    _, rows = _read_rows(result.out_dir / "runs.csv")
+    diverged = rows[1]
+    assert diverged["controller.rho"] == "0.0001" and diverged["status"] == "failed"
+    assert "diverged" in diverged["reason"] and "fmi2DoStep" in diverged["reason"]
+    assert math.isnan(float(diverged["ise_q1 [rad2 s]"])) and diverged["meets_tracking_bound"] == ""
+    assert rows[3]["status"] == "failed" and rows[2]["status"] == "completed"
+    summary = (result.out_dir / "summary.md").read_text()
+    assert "Runs that did not complete" in summary and "run 1 (failed)" in summary
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_a_killed_worker_is_retried_elsewhere(fault_sweep):
+    result, markers = fault_sweep
+    _, rows = _read_rows(result.out_dir / "runs.csv")
+    # the first attempt of run 0 killed its worker; the second ran it to the end
+    assert (markers / "crashed-0").exists() and (markers / "attempts-0").read_text() == "xx"
+    assert rows[0]["status"] == "completed" and float(rows[0]["t_end [s]"]) == STOP_TIME
+    assert result.counts["worker_died"] == 0 and result.counts["completed"] == 2
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_a_run_that_kills_every_worker_is_tried_twice_then_recorded(built_fmus, tmp_path):
+    from cosim.sweep import run_sweep
+    from cosim.sweep.worker import CrashWorker
+
+    spec = _spec_file(tmp_path, built_fmus, '[grid]\n"controller.rho" = [0.08]\n')
+    result = run_sweep(spec, out_dir=tmp_path / "out", workers=2, progress=False,
+                       fault=CrashWorker(str(tmp_path), always=(0,)))
+    assert (tmp_path / "attempts-0").read_text() == "xx"  # once, and once elsewhere
+    _, rows = _read_rows(tmp_path / "out" / "runs.csv")
+    assert rows[0]["status"] == "worker_died" and "died" in rows[0]["reason"]
+    assert result.status == "completed" and result.counts["worker_died"] == 1
+    assert json.loads((tmp_path / "out" / "sweep.json").read_text())["counts"]["worker_died"] == 1
+
+
+_INTERRUPTIBLE = """
+import sys
+from pathlib import Path
+from cosim.sweep import run_sweep
+
+class Record:
+    def __call__(self, run):
+        marker = Path(sys.argv[3]) / f"run-{run}"
+        with open(marker, "a") as stream:
+            stream.write("x")
+if __name__ == "__main__":  # the workers are spawned: they import this file again
+    result = run_sweep(sys.argv[1], out_dir=sys.argv[2], workers=2, progress=False,
+                       resume=sys.argv[4] == "resume", fault=Record())
+    print(result.status, result.counts["ran"])
+    sys.exit(130 if result.status == "interrupted" else 0)
+"""
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
+    spec = _spec_file(tmp_path, built_fmus, """\
+        [random]
+        "plant.m1" = { relative = 0.3 }
+        """, samples=12)
+    script = tmp_path / "sweep_script.py"
+    script.write_text(_INTERRUPTIBLE)
+    out, markers = tmp_path / "out", tmp_path / "markers"
+    markers.mkdir()
+    process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "sweep", str(spec), "--out", str(out),
+                                "--workers", "2"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                               preexec_fn=_default_sigint, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None:
+        rows = _read_rows(out / "runs.csv")[1] if (out / "runs.csv").exists() else []
+        if len(rows) >= 3:
+            break
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "--resume" in stderr and "Traceback" not in stderr, stderr
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["partial"] is True
+    _, first_rows = _read_rows(out / "runs.csv")
+    done = {int(row["run"]) for row in first_rows}
+    assert 3 <= len(done) < 12 and all(row["status"] == "completed" for row in first_rows)
+
+    # resumed from a script with a hook that notes every run a worker starts (the Record
+    # class is defined in the script: cloudpickle sends it by value)
+    resumed = subprocess.run([sys.executable, str(script), str(spec), str(out), str(markers), "resume"],
+                             capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.stdout.split() == ["completed", str(12 - len(done))]
+    _, rows = _read_rows(out / "runs.csv")
+    assert [int(row["run"]) for row in rows] == list(range(12))
+    assert all(row["status"] == "completed" for row in rows)
+    # the finished runs were not run again, the missing ones once each; the rows written
+    # first are unchanged
+    assert sorted(int(p.name.split("-")[1]) for p in markers.iterdir()) == sorted(set(range(12)) - done)
+    assert all(p.read_text() == "x" for p in markers.iterdir())
+    assert [r for r in rows if int(r["run"]) in done] == first_rows
+    assert json.loads((out / "sweep.json").read_text())["status"] == "completed"
