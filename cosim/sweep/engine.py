@@ -173,9 +173,11 @@ class _Cluster:
             # a death to every task assigned to that worker, so a second death nearby can end
             # an innocent run as worker_died too; deaths are rare, and the row says so.)
             with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
-                self.cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                                        dashboard_address=None, silence_logs=logging.ERROR,
-                                                        preload=["cosim.sweep.worker"])
+                # on the loopback only, and no fixed port: other sweeps on the machine may run
+                self.cluster = distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                    dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                    silence_logs=logging.ERROR, preload=["cosim.sweep.worker"])
             self.client = distributed.Client(self.cluster)
             self.description = f"local cluster, {n} worker process(es)"
         self.workers = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
@@ -289,10 +291,10 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
         raise UsageError(f"{runs_path} exists: give --resume to continue that sweep, or another --out")
 
     todo = [p.run for p in points if p.run not in rows]
+    spec_path = spec_file or (spec.source if spec.source and Path(spec.source).is_file() else None)
     header = {"format": SWEEP_FORMAT, "command": list(command) if command is not None else None,
-              "started_at": started_at, "spec_file": str(spec_file or spec.source),
-              "spec_sha256": (hashlib.sha256(Path(spec_file or spec.source).read_bytes()).hexdigest()
-                              if (spec_file or spec.source) else None),
+              "started_at": started_at, "spec_file": spec_path and str(spec_path),
+              "spec_sha256": spec_path and hashlib.sha256(Path(spec_path).read_bytes()).hexdigest(),
               "spec": spec.raw, "samples": spec.samples, "seed": spec.seed, "plan_key": plan_key,
               "system": system.to_dict(), "system_source": system.source, "fmus": fmu_files,
               "versions": _versions(), "resumed": bool(resume)}
@@ -327,19 +329,24 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
     worst_traces = []
     try:
         if todo:
+            cluster_started = time.perf_counter()
             cluster = _Cluster(scheduler=scheduler, workers=workers)
             engine = {"scheduler": scheduler or "local", "description": cluster.description,
-                      "workers": cluster.workers}
+                      "workers": cluster.workers, "cluster_start_s": time.perf_counter() - cluster_started}
             write_manifest("running", engine, files)
             show = sys.stderr.isatty() if progress is None else progress
             if show:
                 from tqdm import tqdm
 
                 bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="run", file=sys.stderr)
-            ran = _run_tasks(cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo],
-                             payloads, rows=rows, values_of=values_of, columns=columns,
-                             template=metric_template, runs_path=runs_path, out=out, bar=bar,
-                             keep_traces=spec.keep_traces)
+            runs_started = time.perf_counter()
+            ran, worker_time = _run_tasks(
+                cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo], payloads,
+                rows=rows, values_of=values_of, columns=columns, template=metric_template,
+                runs_path=runs_path, out=out, bar=bar, keep_traces=spec.keep_traces)
+            # for the benchmark: the runs' wall time, and the part the workers spent in them
+            engine["runs_s"] = time.perf_counter() - runs_started
+            engine["worker_run_time_s"] = worker_time
         if len(rows) == len(points):
             worst = output.worst_runs(spec, columns, rows)
             worst_traces = _worst_traces(cluster, worst, task, payloads, out=out, keep_traces=spec.keep_traces,
@@ -391,7 +398,13 @@ def _payload_future(client, payloads: dict):
 
 def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows: dict, values_of: dict, columns: list,
                template: dict, runs_path: Path, out: Path, bar, keep_traces: bool) -> int:
-    """Submit `tasks`, record each outcome as it arrives; return how many rows were added."""
+    """Submit `tasks`, record each outcome as it arrives.
+
+    Returns
+    -------
+    (int, float)
+        Rows added, and the seconds the workers spent in those runs (FMU cache and co-simulation).
+    """
     import distributed
 
     from ..experiments.paper import write_traces
@@ -399,11 +412,13 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
     client = cluster.client
     payload_future = _payload_future(client, payloads)
     futures = {}
-    for item in tasks:
-        future = client.submit(execute_run, item, payload_future, retries=1, pure=False,
+    for order, item in enumerate(tasks):
+        # in run order (Dask's own order is arbitrary): an interrupted sweep then holds mostly a prefix
+        future = client.submit(execute_run, item, payload_future, retries=1, pure=False, priority=-order,
                                key=f"rnfc-sweep-run-{item.run}-{os.urandom(4).hex()}")
         futures[future.key] = (future, item.run)
     added = 0
+    worker_time = 0.0
     last_write = time.perf_counter()
     try:
         for future in distributed.as_completed([f for f, _ in futures.values()]):
@@ -424,6 +439,8 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
                 write_traces(out / "traces" / f"run_{run:05d}.npz", outcome.trace)
             rows[run] = output.format_row(outcome, values_of[run], columns)
             added += 1
+            if math.isfinite(outcome.wall_time):
+                worker_time += outcome.wall_time
             if outcome.status != STATUS_COMPLETED:
                 _log.info("run %d: %s: %s", run, outcome.status, outcome.reason)
             if bar is not None:
@@ -435,7 +452,7 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
     except BaseException:
         client.cancel([f for f, _ in futures.values()], force=True)
         raise
-    return added
+    return added, worker_time
 
 
 def _worst_traces(cluster, worst, task, payloads, *, out: Path, keep_traces: bool, scheduler, workers,

@@ -143,7 +143,8 @@ def cached_fmu(sha256: str, payload: bytes, *, directory: Path | None = None) ->
     folder = directory if directory is not None else _cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{sha256}.fmu"
-    if not path.is_file() or path.stat().st_size != len(payload):
+    # once per process, the cached file is checked by its hash (a few ms), not trusted by its name
+    if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != sha256:
         handle, tmp_name = tempfile.mkstemp(prefix=f".{sha256}.", suffix=".tmp", dir=folder)
         with os.fdopen(handle, "wb") as stream:
             stream.write(payload)
