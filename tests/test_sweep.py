@@ -89,6 +89,22 @@ def test_draws_depend_only_on_seed_and_index():
     assert all(draw_random_values(more, seed=3, sample=s)["a.x"] == first[s]["a.x"] for s in range(50))
 
 
+def test_runs_cross_the_grid_and_share_the_draws_and_fewer_samples_are_a_prefix():
+    data = {"sweep": {"samples": 5, "seed": 11},
+            "grid": {"c.rho": [0.04, 0.08], "c.mode": [1, 2, 3]},
+            "random": {"p.m": {"uniform": [0.5, 1.5]}, "p.q": {"normal": [0.0, 0.1], "clip": [-0.3, 0.3]}}}
+    spec = sweep_spec_from_dict(data)
+    points = spec.points()
+    assert len(points) == spec.run_count == 30 and [p.run for p in points] == list(range(30))
+    grid = [(p.as_dict()["c.rho"], p.as_dict()["c.mode"]) for p in points[::5]]
+    assert grid == [(0.04, 1), (0.04, 2), (0.04, 3), (0.08, 1), (0.08, 2), (0.08, 3)]  # last fastest
+    draws = [{k: v for k, v in p.values if k.startswith("p.")} for p in points]
+    assert all(draws[r] == draws[r % 5] for r in range(30))  # every grid point meets the same plants
+    quick = spec.with_samples(2).points()
+    assert [{k: v for k, v in p.values if k.startswith("p.")} for p in quick[:2]] == draws[:2]
+    assert spec.group_by == "c.rho"
+
+
 @pytest.mark.parametrize("body, key, rule", [
     ("[sweep]\nsamples = 0\n[grid]\n'c.x' = [1]", "sweep.samples", "integer >= 1"),
     ("[sweep]\nsampels = 3\n[grid]\n'c.x' = [1]", "sweep.sampels", "did you mean 'samples'"),
