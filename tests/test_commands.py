@@ -79,6 +79,9 @@ def _commands(where: Path, config: Path, fmu_dir: Path, traces) -> dict[str, lis
     """Each command with `where` as its output path (the parts that need no FMUs are short)."""
     result, reference = traces
     short = ["--stop-time", "0.5", "--settle-time", "0.1"]
+    sweep_spec = config.parent / "sweep.toml"
+    sweep_spec.write_text(f'[sweep]\nsystem = "{config.name}"\nsettle_time = 0.1\n[experiment]\nstop_time = 0.1\n'
+                          '[grid]\n"controller.rho" = [0.04]\n', encoding="utf-8")
     return {
         "build": ["build", "--out", where],
         "run": ["run", config, "--stop-time", "0.01", "--out", where],
@@ -89,10 +92,11 @@ def _commands(where: Path, config: Path, fmu_dir: Path, traces) -> dict[str, lis
                   "--extra-rho", "--no-ablation", "--jobs", "1"],
         "step-study": ["step-study", "--out", where, "--fmu-dir", fmu_dir, "--rho", "0.12", "--steps", "10",
                        *short, "--no-bisect", "--jobs", "1"],
+        "sweep": ["sweep", sweep_spec, "--out", where, "--workers", "1"],
     }
 
 
-COMMANDS = ("build", "run", "export-ssp", "validate", "reference", "paper", "step-study")
+COMMANDS = ("build", "run", "export-ssp", "validate", "reference", "paper", "step-study", "sweep")
 
 
 @pytest.mark.fmu

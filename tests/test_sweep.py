@@ -368,8 +368,10 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
         time.sleep(0.2)
     os.killpg(process.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
     stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 130, stderr
-    assert "--resume" in stderr and "Traceback" not in stderr, stderr
+    assert process.returncode == 1, stderr  # the contract of every command: Ctrl-C is exit 1
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    assert lines[0].startswith("rnfc-cosim sweep: interrupted; ") and "--resume" in lines[0], lines[0]
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["partial"] is True
     _, first_rows = _read_rows(out / "runs.csv")
@@ -391,3 +393,16 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     assert all(p.read_text() == "x" for p in markers.iterdir())
     assert [r for r in rows if int(r["run"]) in done] == first_rows
     assert json.loads((out / "sweep.json").read_text())["status"] == "completed"
+
+
+@pytest.mark.fmu
+def test_the_command_says_in_one_line_what_it_wrote(built_fmus, tmp_path):
+    spec = _spec_file(tmp_path, built_fmus, '[grid]\n"controller.rho" = [0.08, 0.12]\n')
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "cosim.cli", "sweep", str(spec), "--out", str(out), "--workers", "1"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout.count("\n") == 1, done.stdout
+    assert done.stdout.startswith(f"rnfc-cosim sweep: wrote runs.csv, sweep.json, summary.md and 2 figures to {out} "
+                                  "(2 runs: 2 completed, 0 failed, 0 worker died, 0 error;"), done.stdout
+    assert len(_read_rows(out / "runs.csv")[1]) == 2  # no random factor: no scatter figure

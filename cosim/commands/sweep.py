@@ -3,10 +3,11 @@
 Runs every co-simulation of a sweep spec (``experiments/robustness.toml`` is the shipped
 robustness study; ``robustness.toml`` finds it) on a local cluster of worker processes,
 or on an existing Dask cluster with ``--scheduler``, and writes runs.csv, sweep.json,
-summary.md and the figures into ``--out``.  Exit status: 0 when every run has its row
-(failed runs included: they are results), 1 when the sweep could not finish (the rows
-so far are written and sweep.json says partial), 130 after Ctrl-C (likewise; continue
-with ``--resume``), 2 for a malformed spec or bad options.
+summary.md and the figures into ``--out``.  Exit status (the contract of every command):
+0 when every run has its row (failed runs included: they are results), 1 when the sweep
+could not finish or after Ctrl-C (the rows so far are written, sweep.json says partial or
+interrupted; continue with ``--resume``), 2 for a malformed spec, bad options or a bad
+output path (nothing is run).
 """
 from __future__ import annotations
 
@@ -39,34 +40,44 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="continue the sweep in --out: run only the runs runs.csv lacks")
     parser.add_argument("--fmu-dir", type=Path, default=None, metavar="DIR",
                         help="build the project's FMUs here when missing or stale and run those "
-                             "(default: the FMUs the system description names)")
+                             "(default: build/fmus for the paper's system, as rnfc-cosim paper; "
+                             "the FMUs the system description names for any other)")
 
 
 def main(args: argparse.Namespace) -> int:
     from ..master.errors import UsageError
-    from ..sweep import run_sweep
+    from ..sweep import load_sweep_spec, run_sweep
+    from ..sweep.engine import default_fmu_dir
+    from ._options import prepare_output_dir
 
     if args.scheduler is not None and args.workers is not None:
         raise UsageError("--workers applies to the local cluster; an existing cluster (--scheduler) has its own")
-    out = args.out if args.out is not None else Path("results") / f"sweep-{Path(args.spec).stem}"
+    # everything that can be wrong with the command line is found before anything is built or run
+    spec = load_sweep_spec(args.spec)  # ConfigError -> exit 2 (cosim.cli)
+    if args.samples is not None:
+        spec = spec.with_samples(args.samples)
+    out = args.out if args.out is not None else Path("results") / f"sweep-{Path(spec.source).stem}"
+    fmu_dir = args.fmu_dir if args.fmu_dir is not None else default_fmu_dir(spec)
+    if fmu_dir is not None:
+        prepare_output_dir(fmu_dir, "--fmu-dir")
+    prepare_output_dir(out, "--out")
     try:
-        result = run_sweep(args.spec, out_dir=out, scheduler=args.scheduler, workers=args.workers,
-                           samples=args.samples, resume=args.resume, fmu_dir=args.fmu_dir, progress=None,
-                           command=["rnfc-cosim", *sys.argv[1:]])
-    except (OSError, RuntimeError, SimulationError) as exc:
-        _log.error("the sweep failed: %s", exc)
+        result = run_sweep(spec, out_dir=out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                           fmu_dir=fmu_dir, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
+    except (RuntimeError, SimulationError) as exc:
+        _log.debug("the sweep failed", exc_info=True)
+        print(f"rnfc-cosim sweep: failed: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
     counts = result.counts
-    print(f"{counts['recorded']} of {counts['planned']} runs recorded ({counts['completed']} completed, "
-          f"{counts['failed']} failed, {counts['worker_died']} worker died, {counts['error']} error) "
-          f"in {result.wall_time:.1f} s", file=sys.stderr)
-    if result.status == "interrupted":
-        print(f"rnfc-cosim sweep: interrupted; continue with: rnfc-cosim sweep {args.spec} --out {out} --resume",
-              file=sys.stderr)
-        return 130
+    tally = (f"{counts['completed']} completed, {counts['failed']} failed, {counts['worker_died']} worker died, "
+             f"{counts['error']} error")
     if not result.completed:
+        what = "interrupted" if result.status == "interrupted" else "did not finish"
+        print(f"rnfc-cosim sweep: {what}; {counts['recorded']} of {counts['planned']} runs written to "
+              f"{out / 'runs.csv'} ({tally}), sweep.json says \"{result.status}\"; continue with --resume",
+              file=sys.stderr)
         return 1
-    for role in ("summary", "distribution", "worst_case", "runs"):
-        if role in result.files:
-            print(result.files[role])
+    figures = sum(1 for role in result.files if role in ("distribution", "worst_case") or role.startswith("scatter"))
+    print(f"rnfc-cosim sweep: wrote runs.csv, sweep.json, summary.md and {figures} figures to {out} "
+          f"({counts['planned']} runs: {tally}; {result.wall_time:.0f} s)")
     return 0

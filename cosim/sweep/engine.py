@@ -21,7 +21,9 @@ import logging
 import math
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +39,8 @@ from .spec import SweepSpec, load_sweep_spec
 from .worker import (STATUS_COMPLETED, STATUS_ERROR, STATUS_FAILED, STATUS_INTERRUPTED, STATUS_WORKER_DIED,
                      RunOutcome, RunTask, execute_run)
 
-__all__ = ["SweepResult", "run_sweep", "sweep_system", "SWEEP_FORMAT"]
+__all__ = ["SweepResult", "run_sweep", "sweep_system", "uses_paper_system", "default_fmu_dir", "SWEEP_FORMAT",
+           "DEFAULT_FMU_DIR"]
 
 _log = logging.getLogger(__name__)
 
@@ -79,6 +82,28 @@ class SweepResult:
         return self.status == "completed"
 
 
+#: where the project's FMUs are built for a sweep of the paper's system (as ``rnfc-cosim paper``)
+DEFAULT_FMU_DIR = Path("build/fmus")
+
+
+def uses_paper_system(spec: SweepSpec) -> bool:
+    """Whether the spec runs the paper's system description (no ``system``, or the file
+    :func:`cosim.experiments.runner.find_paper_config` finds: shipped, or in the checkout)."""
+    from ..experiments import runner
+
+    if spec.system_path is None:
+        return True
+    paper = {Path(p).resolve() for p in (runner.PACKAGED_CONFIG, runner.SOURCE_CONFIG)}
+    return Path(spec.system_path).resolve() in paper
+
+
+def default_fmu_dir(spec: SweepSpec) -> Path | None:
+    """``build/fmus`` (relative to the current folder) for the paper's system, whose FMU paths
+    are replaced by freshly built FMUs as ``rnfc-cosim paper`` does; None for any other system,
+    which runs the FMUs it names."""
+    return DEFAULT_FMU_DIR if uses_paper_system(spec) else None
+
+
 def sweep_system(spec: SweepSpec, *, fmu_dir: str | Path | None = None) -> SystemDescription:
     """The system a sweep starts from: the spec's (or the paper's), its experiment overrides applied.
 
@@ -89,11 +114,14 @@ def sweep_system(spec: SweepSpec, *, fmu_dir: str | Path | None = None) -> Syste
     ----------
     fmu_dir : path, optional
         Build the project's FMUs here when missing or stale and run those (as ``rnfc-cosim
-        paper --fmu-dir``); None runs the FMUs the system description names.
+        paper --fmu-dir``); None: :func:`default_fmu_dir` (``build/fmus`` for the paper's
+        system, else the FMUs the system description names).
     """
     from ..experiments.runner import ensure_fmus, find_paper_config
 
     path = spec.system_path if spec.system_path is not None else find_paper_config()
+    if fmu_dir is None:
+        fmu_dir = default_fmu_dir(spec)
     fmu_paths = None
     if fmu_dir is not None:
         built = ensure_fmus(fmu_dir)
@@ -153,14 +181,17 @@ class _Cluster:
     """A Dask client on a fresh local cluster (closed on exit) or on an existing scheduler."""
 
     def __init__(self, *, scheduler: str | None, workers: int | None):
-        import dask
         import distributed
 
         self.cluster = None
-        # Dask logs its start-up and shut-down at INFO; only warnings matter to a sweep's user
-        if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        self.client = None
+        # Dask logs its start-up and shut-down at INFO, and a worker's death as warnings and
+        # errors; the rows record what matters (status worker_died), so Dask speaks only
+        # when asked to (-v: its warnings, -vv: everything)
+        level = logging.getLogger().getEffectiveLevel()
+        if level > logging.DEBUG:
             for name in ("distributed", "dask"):
-                logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger().getEffectiveLevel()))
+                logging.getLogger(name).setLevel(logging.WARNING if level <= logging.INFO else logging.CRITICAL)
         if scheduler is not None:
             try:
                 self.client = distributed.Client(scheduler, timeout="20s")
@@ -168,19 +199,47 @@ class _Cluster:
                 raise UsageError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
             self.description = scheduler
         else:
-            n = workers or os.cpu_count() or 1
-            # A worker that dies costs the run one retry, not the default three.  (Dask charges
-            # a death to every task assigned to that worker, so a second death nearby can end
-            # an innocent run as worker_died too; deaths are rare, and the row says so.)
-            with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
-                # on the loopback only, and no fixed port: other sweeps on the machine may run
-                self.cluster = distributed.LocalCluster(
-                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                    silence_logs=logging.ERROR, preload=["cosim.sweep.worker"])
-            self.client = distributed.Client(self.cluster)
-            self.description = f"local cluster, {n} worker process(es)"
+            self._start_local(workers or os.cpu_count() or 1)
         self.workers = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
+
+    def _start_local(self, n: int) -> None:
+        """Start the local cluster with SIGINT ignored in this process, then restore it.
+
+        A terminal's Ctrl-C reaches every process of its group.  The worker processes are
+        spawned (fork and exec), which keeps an ignored signal ignored: started while SIGINT
+        is ignored here, they never see Ctrl-C, and this process handles it (cancels,
+        writes, closes the cluster).  The price: a Ctrl-C pressed during the one or two
+        seconds of the start is lost.  A worker restarted later by its nanny starts with
+        the default disposition; the workers' preload (:func:`cosim.sweep.worker.dask_setup`)
+        ignores SIGINT from then on.
+        """
+        import dask
+        import distributed
+
+        main = threading.current_thread() is threading.main_thread()
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            try:
+                self._create_local(n, dask, distributed)
+            finally:
+                if main:
+                    signal.signal(signal.SIGINT, handler)
+        except BaseException:
+            self.close()
+            raise
+
+    def _create_local(self, n: int, dask, distributed) -> None:
+        # A worker that dies costs the run one retry, not the default three.  (Dask charges a
+        # death to every task assigned to that worker, so a second death nearby can end an
+        # innocent run as worker_died too; deaths are rare, and the row says so.)
+        with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+            # on the loopback only, and no fixed port: other sweeps on the machine may run
+            self.cluster = distributed.LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.CRITICAL, preload=["cosim.sweep.worker"])
+        self.client = distributed.Client(self.cluster)
+        self.description = f"local cluster, {n} worker process(es)"
 
     def close(self) -> None:
         for thing in (self.client, self.cluster):
@@ -221,7 +280,8 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
         Continue the sweep in `out_dir`: run only the runs runs.csv lacks.  The plan (spec,
         samples, system, FMU contents) must be the one sweep.json recorded.
     fmu_dir : path, optional
-        Build the project's FMUs here when missing or stale and run those.
+        Build the project's FMUs here when missing or stale and run those; None:
+        ``build/fmus`` for the paper's system, else the FMUs the system names.
     progress : bool or None
         Progress bar over the runs on stderr (None: when stderr is a terminal).
     command : sequence of str, optional
@@ -355,7 +415,7 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
             status = "partial"
     except KeyboardInterrupt:
         status = "interrupted"
-        _log.warning("interrupted: %d of %d runs are written to %s; continue with --resume",
+        _log.info("interrupted: %d of %d runs are written to %s; continue with --resume",
                      len(rows), len(points), runs_path)
     finally:
         if bar is not None:

@@ -493,25 +493,28 @@ def sweep_spec_from_dict(data: Mapping[str, Any], *, base_dir: Path | str = ".",
 def find_sweep_spec(spec: str | Path) -> Path:
     """The spec file: `spec` if it exists, else a file of that name beside the paper's system.
 
-    ``robustness.toml`` (or ``robustness``) therefore finds the shipped study wherever the
-    paper's ``paper.toml`` is looked for (:func:`cosim.experiments.runner.find_paper_config`).
+    ``robustness.toml`` (or ``robustness``) therefore finds the shipped study beside the
+    ``paper.toml`` that :func:`cosim.experiments.runner.find_paper_config` finds (in the
+    package, ``cosim/experiments/configs/``; in a checkout, ``experiments/``).
 
     Raises
     ------
     ConfigError
         If neither exists.
     """
-    from ..experiments import runner
+    from ..experiments.runner import find_paper_config
 
     path = Path(spec)
     if path.is_file():
         return path
     if path.parent == Path("."):
         name = path.name if path.suffix == ".toml" else f"{path.name}.toml"
-        for candidate in runner._CONFIG_CANDIDATES:
-            shipped = candidate.with_name(name)
-            if shipped.is_file():
-                return shipped
+        try:
+            shipped = find_paper_config().with_name(name)
+        except ConfigError:
+            shipped = None
+        if shipped is not None and shipped.is_file():
+            return shipped
     raise ConfigError("sweep spec does not exist (nor does a shipped study of that name)", source=str(path))
 
 
