@@ -351,7 +351,7 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     spec = _spec_file(tmp_path, built_fmus, """\
         [random]
         "plant.m1" = { relative = 0.3 }
-        """, samples=12)
+        """, samples=30)
     script = tmp_path / "sweep_script.py"
     script.write_text(_INTERRUPTIBLE)
     out, markers = tmp_path / "out", tmp_path / "markers"
@@ -376,20 +376,20 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     assert manifest["status"] == "interrupted" and manifest["partial"] is True
     _, first_rows = _read_rows(out / "runs.csv")
     done = {int(row["run"]) for row in first_rows}
-    assert 3 <= len(done) < 12 and all(row["status"] == "completed" for row in first_rows)
+    assert 3 <= len(done) < 30 and all(row["status"] == "completed" for row in first_rows)
 
     # resumed from a script with a hook that notes every run a worker starts (the Record
     # class is defined in the script: cloudpickle sends it by value)
     resumed = subprocess.run([sys.executable, str(script), str(spec), str(out), str(markers), "resume"],
                              capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    assert resumed.stdout.split() == ["completed", str(12 - len(done))]
+    assert resumed.stdout.split() == ["completed", str(30 - len(done))]
     _, rows = _read_rows(out / "runs.csv")
-    assert [int(row["run"]) for row in rows] == list(range(12))
+    assert [int(row["run"]) for row in rows] == list(range(30))
     assert all(row["status"] == "completed" for row in rows)
     # the finished runs were not run again, the missing ones once each; the rows written
     # first are unchanged
-    assert sorted(int(p.name.split("-")[1]) for p in markers.iterdir()) == sorted(set(range(12)) - done)
+    assert sorted(int(p.name.split("-")[1]) for p in markers.iterdir()) == sorted(set(range(30)) - done)
     assert all(p.read_text() == "x" for p in markers.iterdir())
     assert [r for r in rows if int(r["run"]) in done] == first_rows
     assert json.loads((out / "sweep.json").read_text())["status"] == "completed"

@@ -387,36 +387,41 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
     bar = None
     cluster = None
     worst_traces = []
+    ctrl_c = _CtrlC()
     try:
-        if todo:
-            cluster_started = time.perf_counter()
-            cluster = _Cluster(scheduler=scheduler, workers=workers)
-            engine = {"scheduler": scheduler or "local", "description": cluster.description,
-                      "workers": cluster.workers, "cluster_start_s": time.perf_counter() - cluster_started}
-            write_manifest("running", engine, files)
-            show = sys.stderr.isatty() if progress is None else progress
-            if show:
-                from tqdm import tqdm
+        with ctrl_c:  # Ctrl-C sets a flag, looked at between runs and between phases
+            if todo:
+                cluster_started = time.perf_counter()
+                cluster = _Cluster(scheduler=scheduler, workers=workers)
+                engine = {"scheduler": scheduler or "local", "description": cluster.description,
+                          "workers": cluster.workers, "cluster_start_s": time.perf_counter() - cluster_started}
+                write_manifest("running", engine, files)
+                show = sys.stderr.isatty() if progress is None else progress
+                if show:
+                    from tqdm import tqdm
 
-                bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="run", file=sys.stderr)
-            runs_started = time.perf_counter()
-            ran, worker_time = _run_tasks(
-                cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo], payloads,
-                rows=rows, values_of=values_of, columns=columns, template=metric_template,
-                runs_path=runs_path, out=out, bar=bar, keep_traces=spec.keep_traces)
-            # for the benchmark: the runs' wall time, and the part the workers spent in them
-            engine["runs_s"] = time.perf_counter() - runs_started
-            engine["worker_run_time_s"] = worker_time
-        if len(rows) == len(points):
-            worst = output.worst_runs(spec, columns, rows)
-            worst_traces = _worst_traces(cluster, worst, task, payloads, out=out, keep_traces=spec.keep_traces,
-                                         scheduler=scheduler, workers=workers, rows=rows, status_index=status_index)
-        else:
-            status = "partial"
+                    bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="run", file=sys.stderr)
+                runs_started = time.perf_counter()
+                ran, worker_time = _run_tasks(
+                    cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo], payloads,
+                    rows=rows, values_of=values_of, columns=columns, template=metric_template,
+                    runs_path=runs_path, out=out, bar=bar, keep_traces=spec.keep_traces, ctrl_c=ctrl_c)
+                # for the benchmark: the runs' wall time, and the part the workers spent in them
+                engine["runs_s"] = time.perf_counter() - runs_started
+                engine["worker_run_time_s"] = worker_time
+            ctrl_c.check()
+            if len(rows) == len(points):
+                worst = output.worst_runs(spec, columns, rows)
+                worst_traces = _worst_traces(cluster, worst, task, payloads, out=out, keep_traces=spec.keep_traces,
+                                             scheduler=scheduler, workers=workers, rows=rows,
+                                             status_index=status_index)
+                ctrl_c.check()
+            else:
+                status = "partial"
     except KeyboardInterrupt:
         status = "interrupted"
         _log.info("interrupted: %d of %d runs are written to %s; continue with --resume",
-                     len(rows), len(points), runs_path)
+                  len(rows), len(points), runs_path)
     finally:
         if bar is not None:
             bar.close()
@@ -457,7 +462,8 @@ def _payload_future(client, payloads: dict):
 
 
 def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows: dict, values_of: dict, columns: list,
-               template: dict, runs_path: Path, out: Path, bar, keep_traces: bool) -> int:
+               template: dict, runs_path: Path, out: Path, bar, keep_traces: bool,
+               ctrl_c: "_CtrlC") -> tuple[int, float]:
     """Submit `tasks`, record each outcome as it arrives.
 
     Returns
@@ -466,8 +472,6 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
         Rows added, and the seconds the workers spent in those runs (FMU cache and co-simulation).
     """
     import distributed
-
-    from ..experiments.paper import write_traces
 
     client = cluster.client
     payload_future = _payload_future(client, payloads)
@@ -480,39 +484,95 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
     added = 0
     worker_time = 0.0
     last_write = time.perf_counter()
+    pending = {f for f, _ in futures.values()}
     try:
-        for future in distributed.as_completed([f for f, _ in futures.values()]):
-            run = futures.pop(future.key)[1]
-            try:
-                outcome = future.result()
-            except distributed.KilledWorker as exc:
-                outcome = _failure(run, STATUS_WORKER_DIED, f"the worker process died on both attempts ({exc})",
-                                   template)
-            except Exception as exc:  # noqa: BLE001 - any task error becomes that run's row
-                outcome = _failure(run, STATUS_ERROR, f"{type(exc).__name__}: {exc}".replace("\n", " / "),
-                                   template)
-            finally:
-                future.release()  # the worker may drop it: a later death of that worker costs nothing
-            if outcome.status == STATUS_INTERRUPTED:
-                continue  # Ctrl-C reached the worker first: not a result; --resume runs it again
-            if keep_traces and outcome.trace is not None:
-                write_traces(out / "traces" / f"run_{run:05d}.npz", outcome.trace)
-            rows[run] = output.format_row(outcome, values_of[run], columns)
-            added += 1
-            if math.isfinite(outcome.wall_time):
-                worker_time += outcome.wall_time
-            if outcome.status != STATUS_COMPLETED:
-                _log.info("run %d: %s: %s", run, outcome.status, outcome.reason)
-            if bar is not None:
-                bar.update(1)
-            now = time.perf_counter()
-            if now - last_write >= _WRITE_EVERY:
-                output.write_runs_csv(runs_path, columns, rows)
-                last_write = now
+        while pending:
+            ctrl_c.check()
+            try:  # wake twice a second to look at the Ctrl-C flag
+                done, pending = distributed.wait(pending, timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for future in sorted(done, key=lambda f: futures[f.key][1]):
+                added, worker_time, last_write = _record(
+                    future, futures, rows=rows, values_of=values_of, columns=columns, template=template,
+                    runs_path=runs_path, out=out, bar=bar, keep_traces=keep_traces, added=added,
+                    worker_time=worker_time, last_write=last_write)
     except BaseException:
         client.cancel([f for f, _ in futures.values()], force=True)
         raise
     return added, worker_time
+
+
+def _record(future, futures: dict, *, rows, values_of, columns, template, runs_path, out, bar, keep_traces,
+            added: int, worker_time: float, last_write: float) -> tuple[int, float, float]:
+    """Turn one finished future into its row (or drop it when Ctrl-C cut it short)."""
+    import distributed
+
+    from ..experiments.paper import write_traces
+
+    run = futures.pop(future.key)[1]
+    try:
+        outcome = future.result()
+    except distributed.KilledWorker as exc:
+        outcome = _failure(run, STATUS_WORKER_DIED, f"the worker process died on both attempts ({exc})",
+                           template)
+    except Exception as exc:  # noqa: BLE001 - any task error becomes that run's row
+        outcome = _failure(run, STATUS_ERROR, f"{type(exc).__name__}: {exc}".replace("\n", " / "),
+                           template)
+    finally:
+        future.release()  # the worker may drop it: a later death of that worker costs nothing
+    if outcome.status == STATUS_INTERRUPTED:
+        # Ctrl-C reached the worker first: not a result; --resume runs it again
+        return added, worker_time, last_write
+    if keep_traces and outcome.trace is not None:
+        write_traces(out / "traces" / f"run_{run:05d}.npz", outcome.trace)
+    rows[run] = output.format_row(outcome, values_of[run], columns)
+    added += 1
+    if math.isfinite(outcome.wall_time):
+        worker_time += outcome.wall_time
+    if outcome.status != STATUS_COMPLETED:
+        _log.info("run %d: %s: %s", run, outcome.status, outcome.reason)
+    if bar is not None:
+        bar.update(1)
+    now = time.perf_counter()
+    if now - last_write >= _WRITE_EVERY:
+        output.write_runs_csv(runs_path, columns, rows)
+        last_write = now
+    return added, worker_time, last_write
+
+
+class _CtrlC:
+    """While active, Ctrl-C sets `requested` instead of raising wherever the main thread is.
+
+    A KeyboardInterrupt raised inside a callback of Dask's or of the garbage collector
+    (a weakref finaliser, say) is printed as "Exception ignored" and lost; the loop looks
+    at the flag instead and raises from its own code.  A second Ctrl-C raises at once.
+    Only Python's default handler in the main thread is replaced.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "_CtrlC":
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C was pressed."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def _worst_traces(cluster, worst, task, payloads, *, out: Path, keep_traces: bool, scheduler, workers,
