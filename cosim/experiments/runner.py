@@ -327,7 +327,9 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
                        for index, case in enumerate(cases)]
             try:
                 for index, handle in pending:
-                    runs[index] = _finish(handle.get(), bar, failure_level)
+                    # kept before it is reported: a Ctrl-C during the report keeps the run
+                    runs[index] = handle.get()
+                    _report(runs[index], bar, failure_level)
             except KeyboardInterrupt:
                 raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
             # let the workers exit normally, so that they delete their extracted FMUs (the
@@ -340,7 +342,7 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
     return [runs[index] for index in range(len(cases))]
 
 
-def _finish(run: CaseRun, bar, failure_level: int) -> CaseRun:
+def _report(run: CaseRun, bar, failure_level: int) -> None:
     if run.completed:
         _log.info("%s: completed in %.1f s", run.case.name, run.wall_time)
     else:
@@ -348,4 +350,3 @@ def _finish(run: CaseRun, bar, failure_level: int) -> CaseRun:
     if bar is not None:
         bar.set_postfix_str(run.case.name)
         bar.update(1)
-    return run
