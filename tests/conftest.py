@@ -57,6 +57,26 @@ def pytest_configure(config):
     atexit.register(shutil.rmtree, session_tmp, True)
 
 
+def pytest_addoption(parser):
+    parser.addoption("--run-slow", action="store_true",
+                     help="also run the tests marked slow (CI=true or 1 runs them anyway)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Leave out the slow tests in a local run, unless asked for; CI runs every test.
+
+    Asked for means ``--run-slow``, or a ``-m`` expression of one's own (``-m slow`` runs
+    just them). The local ``python -m pytest`` then stays within a few minutes on 2 cores.
+    """
+    if running_in_ci() or config.getoption("--run-slow") or config.getoption("markexpr"):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow") is not None]
+    if slow:
+        items[:] = [item for item in items if item.get_closest_marker("slow") is None]
+        config.hook.pytest_deselected(items=slow)
+        config._cosim_slow_left_out = len(slow)
+
+
 def _own_extraction_root() -> str | None:
     from cosim.master import archive
 
@@ -74,6 +94,10 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    left_out = getattr(config, "_cosim_slow_left_out", 0)
+    if left_out:
+        terminalreporter.write_line(f"{left_out} slow tests left out (a local run): --run-slow or CI=true "
+                                    "runs them too, as CI does")
     leftovers = getattr(config, "_cosim_leftovers", [])
     if leftovers:
         terminalreporter.write_line(
