@@ -406,3 +406,45 @@ def test_the_command_says_in_one_line_what_it_wrote(built_fmus, tmp_path):
     assert done.stdout.startswith(f"rnfc-cosim sweep: wrote runs.csv, sweep.json, summary.md and 2 figures to {out} "
                                   "(2 runs: 2 completed, 0 failed, 0 worker died, 0 error;"), done.stdout
     assert len(_read_rows(out / "runs.csv")[1]) == 2  # no random factor: no scatter figure
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_a_sweep_on_an_existing_cluster_gives_the_local_clusters_table(six_run_sweep, tmp_path):
+    """``--scheduler``: a scheduler and two workers started apart from the sweep, as on a cluster.
+
+    The workers run in a folder of their own and get the FMUs by content; the table must equal
+    the local cluster's to the last digit (seeds come from the run index, not the worker).
+    """
+    from cosim.sweep import run_sweep
+
+    spec_path, local = six_run_sweep
+    scheduler_file = tmp_path / "scheduler.json"
+    workers_folder = tmp_path / "elsewhere"
+    workers_folder.mkdir()
+    environment = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    processes = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                   "--port", "0", "--no-dashboard", "--scheduler-file", str(scheduler_file)],
+                                  cwd=workers_folder, env=environment, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 60
+        while not scheduler_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        address = json.loads(scheduler_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        processes.append(subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "2", "--nthreads", "1",
+             "--no-dashboard", "--local-directory", str(workers_folder)],
+            cwd=workers_folder, env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        result = run_sweep(spec_path, out_dir=tmp_path / "out", scheduler=address, progress=False)
+    finally:
+        for process in reversed(processes):
+            process.terminate()
+        for process in reversed(processes):
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+    assert result.status == "completed" and result.counts["completed"] == 6
+    assert (tmp_path / "out" / "runs.csv").read_text() == (local.out_dir / "runs.csv").read_text()
