@@ -13,7 +13,7 @@ run), as in tests/test_convergence.py.
 Error measures: E_q = max_t max_i |q_i(t) - q_i^c(t)| (rad); E_ise = max_i
 |ise_i(T) - ise_i^c(T)| (rad^2 s).  Observed order p = log2(E(h) / E(h/2)).
 
-Run:  /work/venv/bin/python bench/bench_convergence.py [--stop-time 2] [--rho 0.04 0.08 0.12]
+Run:  python bench/bench_convergence.py [--stop-time 2] [--rho 0.04 0.08 0.12]
       [--levels 4] [--master]
 """
 from __future__ import annotations
