@@ -15,6 +15,9 @@ import subprocess
 import zipfile
 from pathlib import Path
 
+#: the folder of fmi2_types.h
+_FMI2_HEADERS = Path(__file__).resolve().parents[1] / "fmu_launcher"
+
 STAIR_GUID = "{6b1c3f1e-2a4d-4f51-9c0e-000000005741}"
 
 STAIR_C = r'''
@@ -23,27 +26,7 @@ STAIR_C = r'''
 #include <math.h>
 #include <float.h>
 
-typedef void *fmi2Component;
-typedef void *fmi2ComponentEnvironment;
-typedef void *fmi2FMUstate;
-typedef unsigned int fmi2ValueReference;
-typedef double fmi2Real;
-typedef int fmi2Integer;
-typedef int fmi2Boolean;
-typedef char fmi2Char;
-typedef const fmi2Char *fmi2String;
-typedef char fmi2Byte;
-typedef enum { fmi2OK, fmi2Warning, fmi2Discard, fmi2Error, fmi2Fatal, fmi2Pending } fmi2Status;
-typedef int fmi2Type;
-typedef int fmi2StatusKind;   /* 0 DoStepStatus, 1 PendingStatus, 2 LastSuccessfulTime, 3 Terminated */
-typedef void (*fmi2CallbackLogger)(fmi2ComponentEnvironment, fmi2String, fmi2Status, fmi2String, fmi2String, ...);
-typedef struct {
-    fmi2CallbackLogger logger;
-    void *(*allocateMemory)(size_t, size_t);
-    void (*freeMemory)(void *);
-    void (*stepFinished)(fmi2ComponentEnvironment, fmi2Status);
-    fmi2ComponentEnvironment componentEnvironment;
-} fmi2CallbackFunctions;
+#include "fmi2_types.h"  /* the FMI 2.0 types, shared with the launcher and the test host */
 
 #define EXPORT __attribute__((visibility("default")))
 #define SOLVER_STEP 0.1
@@ -180,8 +163,8 @@ def build_stair(directory: Path) -> Path:
     source = directory / "stair.c"
     source.write_text(STAIR_C)
     library = directory / "Stair.so"
-    subprocess.run([compiler, "-shared", "-fPIC", "-O1", "-fvisibility=hidden", "-o", str(library),
-                    str(source), "-lm"], check=True, capture_output=True, text=True)
+    subprocess.run([compiler, "-shared", "-fPIC", "-O1", "-fvisibility=hidden", "-I", str(_FMI2_HEADERS),
+                    "-o", str(library), str(source), "-lm"], check=True, capture_output=True, text=True)
     fmu = directory / "Stair.fmu"
     with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("modelDescription.xml", STAIR_XML)
