@@ -28,7 +28,7 @@ from xml.etree import ElementTree as ET
 from .errors import ConfigError
 from .results import atomic_write_bytes
 from .description import SystemDescription
-from .units import SIUnit, parse_unit
+from .units import BASE_UNITS, SIUnit, parse_unit
 
 __all__ = ["export_ssp", "ANNOTATION_TYPE", "PARAMETER_SET"]
 
@@ -70,8 +70,7 @@ def _declared_units(system: SystemDescription) -> dict[str, SIUnit]:
         for unit in read_model_description(str(path), validate=False).unitDefinitions:
             base = unit.baseUnit
             if base is not None and unit.name not in declared:
-                declared[unit.name] = SIUnit(tuple(int(getattr(base, n) or 0) for n in
-                                                   ("kg", "m", "s", "A", "K", "mol", "cd", "rad")),
+                declared[unit.name] = SIUnit(tuple(int(getattr(base, n) or 0) for n in BASE_UNITS),
                                              float(base.factor or 1.0), float(base.offset or 0.0))
     return declared
 
