@@ -6,8 +6,8 @@ exit-status contract:
 
 * 0 -- success;
 * 1 -- the simulation or the validation failed, or the command was interrupted
-  (Ctrl-C; what was finished stays written and, where the command writes a
-  manifest, it says ``"status": "interrupted"``);
+  (Ctrl-C, SIGTERM or SIGHUP; what was finished stays written and, where the
+  command writes a manifest, it says ``"status": "interrupted"``);
 * 2 -- bad usage, a bad configuration or a bad path; nothing was run.
 
 A failure is reported as one line on standard error, never as a traceback
@@ -24,6 +24,7 @@ import sys
 
 from . import __version__
 from .master.errors import ConfigError, SimulationError, UsageError
+from .master.interrupts import terminate_as_ctrl_c
 
 #: sub-command name -> module under cosim.commands
 COMMANDS = {
@@ -95,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _configure_logging(args.verbose)
     command = f"rnfc-cosim {args.command}"
+    terminate_as_ctrl_c()  # kill, a batch system's time limit, a closed terminal: as Ctrl-C
     try:
         return int(args._main(args))
     except (ConfigError, UsageError) as exc:

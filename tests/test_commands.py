@@ -197,8 +197,12 @@ def test_a_missing_config_is_exit_2_before_anything_is_built(tmp_path):
 
 
 @pytest.mark.fmu
-def test_ctrl_c_in_paper(built_fmus, tmp_path):
-    """Like test_master_run.test_ctrl_c_on_the_command_line: SIGINT after the first run came back."""
+@pytest.mark.parametrize("signum", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)],
+                         ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_in_paper(built_fmus, tmp_path, signum):
+    """Like test_master_run.test_ctrl_c_on_the_command_line: SIGINT after the first run came back.
+
+    SIGTERM (``kill PID``, a batch system's time limit) to the parent alone does the same."""
     fmu_dir = Path(built_fmus["PendulumPlant"]).parent
     out = tmp_path / "paper"
     process = subprocess.Popen(
@@ -210,7 +214,7 @@ def test_ctrl_c_in_paper(built_fmus, tmp_path):
         seen.append(line)
         if ": completed in " in line:
             break
-    process.send_signal(signal.SIGINT)
+    process.send_signal(signum)
     rest = process.communicate(timeout=120)[1]
     err = "".join(seen) + rest
     assert process.returncode == 1, err

@@ -396,6 +396,37 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
 
 
 @pytest.mark.fmu
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_and_sighup_stop_a_sweep_as_ctrl_c_does(built_fmus, tmp_path, signum):
+    # `kill PID`, a batch system's time limit or a closed terminal signal the client alone;
+    # their default action would end it with sweep.json still saying "running"
+    spec = _spec_file(tmp_path, built_fmus, """\
+        [random]
+        "plant.m1" = { relative = 0.3 }
+        """, samples=30)
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "sweep", str(spec), "--out", str(out),
+                                "--workers", "2"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                               start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None:
+        if (out / "runs.csv").exists() and len(_read_rows(out / "runs.csv")[1]) >= 2:
+            break
+        time.sleep(0.2)
+    process.send_signal(signum)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 1, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rnfc-cosim sweep: interrupted; "), stderr
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["partial"] is True
+    rows = _read_rows(out / "runs.csv")[1]
+    assert 2 <= len(rows) < 30 and manifest["counts"]["recorded"] == len(rows)
+
+
+@pytest.mark.fmu
 def test_the_command_says_in_one_line_what_it_wrote(built_fmus, tmp_path):
     spec = _spec_file(tmp_path, built_fmus, '[grid]\n"controller.rho" = [0.08, 0.12]\n')
     out = tmp_path / "out"

@@ -11,7 +11,7 @@ import signal
 import threading
 from typing import Sequence
 
-__all__ = ["DeferredInterrupts"]
+__all__ = ["DeferredInterrupts", "is_default_handler", "terminate_as_ctrl_c"]
 
 _log = logging.getLogger(__name__)
 
@@ -23,6 +23,31 @@ class _Pending:
 
     def __init__(self):
         self.signal: int | None = None
+
+
+def is_default_handler(number: int) -> bool:
+    """Whether signal `number` still has a default handling that a guard may take over.
+
+    That is Python's KeyboardInterrupt handler (SIGINT's default, and what the command line
+    gives SIGTERM and SIGHUP, see :func:`terminate_as_ctrl_c`) or, for any signal but
+    SIGINT, the operating system's default action.  An ignored signal or a handler of the
+    application's own is left alone.
+    """
+    current = signal.getsignal(number)
+    return current is signal.default_int_handler or (number != signal.SIGINT and current is signal.SIG_DFL)
+
+
+def terminate_as_ctrl_c() -> None:
+    """Make SIGTERM and SIGHUP raise KeyboardInterrupt, as Ctrl-C does (the command line's choice).
+
+    ``kill PID``, a batch system's time limit and a closed terminal then stop any command
+    the way Ctrl-C does: what finished is written and the manifest says "interrupted",
+    instead of the process ending with a manifest that still says "running".  Signals that
+    are ignored or have a handler already are left alone.  Main thread only.
+    """
+    for number in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(number) is signal.SIG_DFL:
+            signal.signal(number, signal.default_int_handler)
 
 
 class DeferredInterrupts:
@@ -63,9 +88,7 @@ class DeferredInterrupts:
         stack.append(self)
         if threading.current_thread() is threading.main_thread():
             for number in self.signals:
-                current = signal.getsignal(number)
-                default = signal.default_int_handler if number == signal.SIGINT else signal.SIG_DFL
-                if current is default:
+                if is_default_handler(number):
                     self._previous[number] = signal.signal(number, self._handle)
         return self
 

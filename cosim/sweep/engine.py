@@ -32,6 +32,7 @@ from typing import Callable, Sequence
 from .. import __version__
 from ..master.description import SystemDescription
 from ..master.errors import ConfigError, UsageError
+from ..master.interrupts import is_default_handler
 from ..master.loading import load_system
 from ..master.results import atomic_write_bytes
 from . import output
@@ -542,22 +543,28 @@ def _record(future, futures: dict, *, rows, values_of, columns, template, runs_p
 
 
 class _CtrlC:
-    """While active, Ctrl-C sets `requested` instead of raising wherever the main thread is.
+    """While active, Ctrl-C (or SIGTERM, SIGHUP) sets `requested` instead of raising wherever the main thread is.
 
     A KeyboardInterrupt raised inside a callback of Dask's or of the garbage collector
     (a weakref finaliser, say) is printed as "Exception ignored" and lost; the loop looks
-    at the flag instead and raises from its own code.  A second Ctrl-C raises at once.
-    Only Python's default handler in the main thread is replaced.
+    at the flag instead and raises from its own code.  A second signal raises at once.
+    SIGTERM and SIGHUP (``kill``, a closed terminal, a batch system's time limit) stop the
+    sweep as Ctrl-C does, so that what finished is written and the manifest says
+    "interrupted"; their default action would end the process with a stale manifest.
+    Only default handlers in the main thread are replaced.
     """
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self._previous = {}
 
     def __enter__(self) -> "_CtrlC":
-        if (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+        if threading.current_thread() is threading.main_thread():
+            for number in self._SIGNALS:
+                if is_default_handler(number):
+                    self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
@@ -566,13 +573,14 @@ class _CtrlC:
         self.requested = True
 
     def check(self) -> None:
-        """Raise KeyboardInterrupt if Ctrl-C was pressed."""
+        """Raise KeyboardInterrupt if Ctrl-C was pressed (or SIGTERM, SIGHUP received)."""
         if self.requested:
             raise KeyboardInterrupt
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+        self._previous = {}
 
 
 def _worst_traces(cluster, worst, task, payloads, *, out: Path, keep_traces: bool, scheduler, workers,
