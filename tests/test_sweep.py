@@ -238,6 +238,9 @@ def test_sweep_writes_manifest_summary_and_figures(six_run_sweep):
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["status"] == "completed" and manifest["partial"] is False
     assert manifest["counts"]["completed"] == 6 and manifest["engine"]["workers"] == 2
+    # the workers' time in the runs, wall and CPU of the run threads (the benchmark reads both)
+    engine = manifest["engine"]
+    assert 0 < engine["worker_cpu_time_s"] <= engine["worker_run_time_s"] + 0.05 < engine["runs_s"] * 2 + 0.05
     assert set(manifest["fmus"]) == {"plant", "controller"}
     assert all(len(entry["sha256"]) == 64 for entry in manifest["fmus"].values())
     assert manifest["versions"]["distributed"] and manifest["spec"]["grid"]["controller.rho"] == [0.04, 0.12]

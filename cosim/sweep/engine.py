@@ -403,13 +403,15 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
 
                     bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="run", file=sys.stderr)
                 runs_started = time.perf_counter()
-                ran, worker_time = _run_tasks(
+                ran, worker_times = _run_tasks(
                     cluster, [task(run, keep=spec.keep_traces, with_fault=True) for run in todo], payloads,
                     rows=rows, values_of=values_of, columns=columns, template=metric_template,
                     runs_path=runs_path, out=out, bar=bar, keep_traces=spec.keep_traces, ctrl_c=ctrl_c)
-                # for the benchmark: the runs' wall time, and the part the workers spent in them
+                # for the benchmark: the runs' wall time, the part the workers spent in them, and the
+                # CPU time of that part (wall minus CPU is time the run waited for a core)
                 engine["runs_s"] = time.perf_counter() - runs_started
-                engine["worker_run_time_s"] = worker_time
+                engine["worker_run_time_s"] = worker_times.wall
+                engine["worker_cpu_time_s"] = worker_times.cpu
             ctrl_c.check()
             if len(rows) == len(points):
                 worst = output.worst_runs(spec, columns, rows)
@@ -464,13 +466,13 @@ def _payload_future(client, payloads: dict):
 
 def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows: dict, values_of: dict, columns: list,
                template: dict, runs_path: Path, out: Path, bar, keep_traces: bool,
-               ctrl_c: "_CtrlC") -> tuple[int, float]:
+               ctrl_c: "_CtrlC") -> tuple[int, "_WorkerTimes"]:
     """Submit `tasks`, record each outcome as it arrives.
 
     Returns
     -------
-    (int, float)
-        Rows added, and the seconds the workers spent in those runs (FMU cache and co-simulation).
+    (int, _WorkerTimes)
+        Rows added, and the time the workers spent in those runs (FMU cache and co-simulation).
     """
     import distributed
 
@@ -483,7 +485,7 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
                                key=f"rnfc-sweep-run-{item.run}-{os.urandom(4).hex()}")
         futures[future.key] = (future, item.run)
     added = 0
-    worker_time = 0.0
+    worker_times = _WorkerTimes()
     last_write = time.perf_counter()
     pending = {f for f, _ in futures.values()}
     try:
@@ -494,19 +496,33 @@ def _run_tasks(cluster: _Cluster, tasks: list[RunTask], payloads: dict, *, rows:
             except TimeoutError:
                 continue
             for future in sorted(done, key=lambda f: futures[f.key][1]):
-                added, worker_time, last_write = _record(
+                added, last_write = _record(
                     future, futures, rows=rows, values_of=values_of, columns=columns, template=template,
                     runs_path=runs_path, out=out, bar=bar, keep_traces=keep_traces, added=added,
-                    worker_time=worker_time, last_write=last_write)
+                    worker_times=worker_times, last_write=last_write)
     except BaseException:
         client.cancel([f for f, _ in futures.values()], force=True)
         raise
-    return added, worker_time
+    return added, worker_times
+
+
+@dataclass
+class _WorkerTimes:
+    """Seconds the workers spent in the runs recorded so far: wall clock, and CPU of the run's thread."""
+
+    wall: float = 0.0
+    cpu: float = 0.0
+
+    def add(self, outcome: RunOutcome) -> None:
+        if math.isfinite(outcome.wall_time):
+            self.wall += outcome.wall_time
+        if math.isfinite(outcome.cpu_time):
+            self.cpu += outcome.cpu_time
 
 
 def _record(future, futures: dict, *, rows, values_of, columns, template, runs_path, out, bar, keep_traces,
-            added: int, worker_time: float, last_write: float) -> tuple[int, float, float]:
-    """Turn one finished future into its row (or drop it when Ctrl-C cut it short)."""
+            added: int, worker_times: _WorkerTimes, last_write: float) -> tuple[int, float]:
+    """Turn one finished future into its row (or drop it when Ctrl-C cut it short); adds to `worker_times`."""
     import distributed
 
     from ..experiments.paper import write_traces
@@ -524,13 +540,12 @@ def _record(future, futures: dict, *, rows, values_of, columns, template, runs_p
         future.release()  # the worker may drop it: a later death of that worker costs nothing
     if outcome.status == STATUS_INTERRUPTED:
         # Ctrl-C reached the worker first: not a result; --resume runs it again
-        return added, worker_time, last_write
+        return added, last_write
     if keep_traces and outcome.trace is not None:
         write_traces(out / "traces" / f"run_{run:05d}.npz", outcome.trace)
     rows[run] = output.format_row(outcome, values_of[run], columns)
     added += 1
-    if math.isfinite(outcome.wall_time):
-        worker_time += outcome.wall_time
+    worker_times.add(outcome)
     if outcome.status != STATUS_COMPLETED:
         _log.info("run %d: %s: %s", run, outcome.status, outcome.reason)
     if bar is not None:
@@ -539,7 +554,7 @@ def _record(future, futures: dict, *, rows, values_of, columns, template, runs_p
     if now - last_write >= _WRITE_EVERY:
         output.write_runs_csv(runs_path, columns, rows)
         last_write = now
-    return added, worker_time, last_write
+    return added, last_write
 
 
 class _CtrlC:

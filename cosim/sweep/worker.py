@@ -102,6 +102,9 @@ class RunOutcome:
     trace : structured ndarray or None
     wall_time : float
         s spent in the worker on this run (FMU cache and co-simulation).
+    cpu_time : float
+        CPU s of the worker thread in that time; less than `wall_time` by the time the run
+        waited for a core (other processes on the machine).
     """
 
     run: int
@@ -110,6 +113,7 @@ class RunOutcome:
     columns: dict
     trace: np.ndarray | None = None
     wall_time: float = math.nan
+    cpu_time: float = math.nan
 
 
 def _cache_dir() -> Path:
@@ -200,7 +204,7 @@ def execute_run(task: RunTask, fmu_payloads: Mapping[str, bytes]) -> RunOutcome:
     fmu_payloads : mapping
         ``{sha256: bytes}`` of every FMU the system runs.
     """
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.thread_time()
     if task.fault is not None:
         task.fault(task.run)
     config = {**task.config, "instances": {name: dict(entry) for name, entry in task.config["instances"].items()}}
@@ -212,7 +216,8 @@ def execute_run(task: RunTask, fmu_payloads: Mapping[str, bytes]) -> RunOutcome:
     outcome = outcome_from_result(task.run, result, system, settle_time=task.settle_time,
                                   metrics=task.metrics, keep_trace=task.keep_trace)
     return RunOutcome(run=outcome.run, status=outcome.status, reason=outcome.reason, columns=outcome.columns,
-                      trace=outcome.trace, wall_time=time.perf_counter() - started)
+                      trace=outcome.trace, wall_time=time.perf_counter() - started,
+                      cpu_time=time.thread_time() - cpu_started)
 
 
 def dask_setup(worker) -> None:
