@@ -323,7 +323,9 @@ def test_killing_the_worker_mid_run_is_an_error_status_not_a_crash(host, fmus, t
 
 def test_a_hung_worker_times_out_with_an_error_status(host, fmus, tmp_path):
     config = _closed_loop(fmus).write(tmp_path / "loop.cfg", steps=400)
-    process, pid = _paused_host(host, config, _env(RNFC_FMU_TIMEOUT="2"))
+    # the timeout covers the workers' start too (importing numpy and scipy), which took more
+    # than 2 s on a loaded 2-core machine: 10 s leaves room for that and still shows the hang
+    process, pid = _paused_host(host, config, _env(RNFC_FMU_TIMEOUT="10"))
     workers = _children(pid)
     os.kill(workers[1], signal.SIGSTOP)
     started = time.monotonic()
@@ -336,7 +338,7 @@ def test_a_hung_worker_times_out_with_an_error_status(host, fmus, tmp_path):
             except ProcessLookupError:
                 pass
     assert process.returncode == 2, err[-3000:]
-    assert "did not answer within 2 s (RNFC_FMU_TIMEOUT) and was killed" in err
+    assert "did not answer within 10 s (RNFC_FMU_TIMEOUT) and was killed" in err
     assert time.monotonic() - started < 60
     time.sleep(0.5)
     assert not any(Path(f"/proc/{w}").exists() for w in workers)
