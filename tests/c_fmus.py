@@ -5,8 +5,14 @@ output ``counter`` starts at 1 and goes up by one at every whole second (found b
 internal fixed step of 0.1 s); when it reaches 10 (t = 9 s) ``fmi2DoStep`` returns
 fmi2Discard, ``fmi2GetBooleanStatus(fmi2Terminated)`` is then true and
 ``fmi2GetRealStatus(fmi2LastSuccessfulTime)`` the time reached.  Its log messages go
-through the master's callback.  The C source declares the few FMI 2.0 types it needs
-itself, so no FMI headers are needed.
+through the master's callback.
+
+One addition: a fixed parameter ``direction`` of the Enumeration type ``Direction``
+(items ``down = -1``, ``hold = 0``, ``up = 1``; start ``up``) is what the counter adds at
+each second, so a master's fmi2SetInteger shows in the output.  Like a real FMU, the C code
+refuses (fmi2Error, with a logged message) a value that is not an item, or a set after
+initialisation; ``fmi2GetInteger`` reads it back.  The FMI 2.0 types come from the
+launcher's ``fmi2_types.h``.
 """
 from __future__ import annotations
 
@@ -37,6 +43,8 @@ typedef struct {
     double time;
     long solver_steps;
     int counter;
+    int direction;      /* the Enumeration Direction: -1, 0 or 1 */
+    int initialized;    /* fmi2ExitInitializationMode was called: direction is fixed */
     double next_event;
     int terminated;
 } Stair;
@@ -52,6 +60,7 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     s->cb = *functions;
     strncpy(s->name, name, sizeof(s->name) - 1);
     s->counter = 1;
+    s->direction = 1;
     s->next_event = 1.0;
     return s;
 }
@@ -59,19 +68,40 @@ EXPORT void fmi2FreeInstance(fmi2Component c) { free(c); }
 EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDefined, fmi2Real tol, fmi2Real start,
                                       fmi2Boolean stopDefined, fmi2Real stop) { ((Stair *)c)->time = start; return fmi2OK; }
 EXPORT fmi2Status fmi2EnterInitializationMode(fmi2Component c) { return fmi2OK; }
-EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c) { return fmi2OK; }
+EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c) { ((Stair *)c)->initialized = 1; return fmi2OK; }
 EXPORT fmi2Status fmi2Terminate(fmi2Component c) { return fmi2OK; }
 EXPORT fmi2Status fmi2Reset(fmi2Component c) { return fmi2Error; }
 
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real v[]) { return n ? fmi2Error : fmi2OK; }
 EXPORT fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]) {
-    for (size_t i = 0; i < n; i++) { if (vr[i] != 1) return fmi2Error; v[i] = ((Stair *)c)->counter; }
+    Stair *s = (Stair *)c;
+    for (size_t i = 0; i < n; i++) {
+        if (vr[i] == 1) v[i] = s->counter;
+        else if (vr[i] == 2) v[i] = s->direction;
+        else return fmi2Error;
+    }
     return fmi2OK;
 }
 EXPORT fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]) { return n ? fmi2Error : fmi2OK; }
 EXPORT fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]) { return n ? fmi2Error : fmi2OK; }
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real v[]) { return n ? fmi2Error : fmi2OK; }
-EXPORT fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]) { return n ? fmi2Error : fmi2OK; }
+EXPORT fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]) {
+    Stair *s = (Stair *)c;
+    for (size_t i = 0; i < n; i++) {
+        if (vr[i] != 2 || s->initialized) {
+            s->cb.logger(s->cb.componentEnvironment, s->name, fmi2Error, "logStatusError",
+                         "fmi2SetInteger: value reference %u cannot be set now", (unsigned)vr[i]);
+            return fmi2Error;
+        }
+        if (v[i] < -1 || v[i] > 1) {
+            s->cb.logger(s->cb.componentEnvironment, s->name, fmi2Error, "logStatusError",
+                         "direction: %d is not an item of Direction", (int)v[i]);
+            return fmi2Error;
+        }
+        s->direction = v[i];
+    }
+    return fmi2OK;
+}
 EXPORT fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[]) { return n ? fmi2Error : fmi2OK; }
 EXPORT fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[]) { return n ? fmi2Error : fmi2OK; }
 
@@ -96,7 +126,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     while (s->time + SOLVER_STEP < end + epsilon) {
         s->time = SOLVER_STEP * (double)(++s->solver_steps);
         if (s->time + epsilon >= s->next_event) {
-            s->counter++;
+            s->counter += s->direction;
             s->next_event += 1.0;
         }
         if (s->counter >= 10) {
@@ -130,10 +160,23 @@ STAIR_XML = f'''<?xml version="1.0" encoding="UTF-8"?>
     description="counter 1, 2, ... at each second; ends the simulation at t = 9 s"
     generationTool="rnfc-cosim tests (C)" variableNamingConvention="structured" numberOfEventIndicators="0">
   <CoSimulation modelIdentifier="Stair" canHandleVariableCommunicationStepSize="true"/>
+  <TypeDefinitions>
+    <SimpleType name="Direction">
+      <Enumeration>
+        <Item name="down" value="-1" description="the counter goes down by one a second"/>
+        <Item name="hold" value="0" description="the counter holds"/>
+        <Item name="up" value="1" description="the counter goes up by one a second"/>
+      </Enumeration>
+    </SimpleType>
+  </TypeDefinitions>
   <DefaultExperiment startTime="0" stopTime="10" stepSize="0.2"/>
   <ModelVariables>
     <ScalarVariable name="counter" valueReference="1" causality="output" variability="discrete" initial="exact">
       <Integer start="1"/>
+    </ScalarVariable>
+    <ScalarVariable name="direction" valueReference="2" causality="parameter" variability="fixed"
+        description="what the counter adds at each second">
+      <Enumeration declaredType="Direction" start="1"/>
     </ScalarVariable>
   </ModelVariables>
   <ModelStructure>

@@ -112,6 +112,91 @@ def test_enumerations_are_exported_to_ssp_as_enumeration(tmp_path, crafted):
     assert [(item.get("name"), item.get("value")) for item in items] == [("off", "0"), ("slow", "1"), ("fast", "4")]
 
 
+# ------------------------------------------------------------------------- Enumerations in a real FMU
+
+@pytest.fixture(scope="module")
+def stair(tmp_path_factory):
+    from c_fmus import build_stair, c_compiler
+
+    if c_compiler() is None:
+        pytest.skip("no C compiler (cc, gcc or clang); .ci/run installs gcc")
+    return build_stair(tmp_path_factory.mktemp("stair_enum"))
+
+
+def stair_config(tmp_path: Path, stair: Path, direction: str = "") -> Path:
+    config = tmp_path / "stair.toml"
+    config.write_text(textwrap.dedent(f'''\
+        [experiment]
+        stop_time = 3.0
+        step_size = 0.5
+        [instances.stair]
+        fmu = "{stair.as_posix()}"
+        [instances.stair.parameters]
+        {direction}
+        [output]
+        variables = ["stair.counter", "stair.direction"]
+    '''))
+    return config
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("direction, extra, value", [
+    ("", [], 1),  # the FMU's start value, up
+    ('direction = "down"', [], -1),
+    ("direction = 0", [], 0),
+    ("", ["--set", "stair.direction=down"], -1),
+    ('direction = "down"', ["--set", "stair.direction=0"], 0),
+    ("", ["--set", "stair.direction=-1"], -1),
+])
+def test_an_enumeration_reaches_the_fmu_through_fmi2SetInteger(tmp_path, capsys, stair, direction, extra, value):
+    from cosim.master.results import read_csv
+
+    out = tmp_path / "out"
+    status, err = run([stair_config(tmp_path, stair, direction), "--out", out, *extra], capsys)
+    assert status == 0, err
+    data = read_csv(out / "result.csv")
+    # read back by fmi2GetInteger, and used by the FMU: the counter adds it at each second
+    assert list(data["stair.direction"]) == [value] * 7
+    assert list(data["stair.counter"]) == [1, 1, 1 + value, 1 + value, 1 + 2 * value, 1 + 2 * value, 1 + 3 * value]
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("direction, extra, key, rule", [
+    ("direction = 2", [], "instances.stair.parameters.direction", "2 is not a value of Direction"),
+    # beyond Int32 too, the answer is the declared items
+    ("direction = -2147483649", [], "instances.stair.parameters.direction", "-2147483649 is not a value of Direction"),
+    ('direction = "sideways"', [], "instances.stair.parameters.direction", "'sideways' is not an item of Direction"),
+    ('direction = "Up"', [], "instances.stair.parameters.direction", "did you mean 'up'?"),
+    ("", ["--set", "stair.direction=5"], "--set.stair.direction", "5 is not a value of Direction"),
+    ("", ["--set", "stair.direction=hold-on"], "--set.stair.direction", "'hold-on' is not an item of Direction"),
+])
+def test_a_value_outside_the_fmus_items_exits_2(tmp_path, capsys, stair, direction, extra, key, rule):
+    config = stair_config(tmp_path, stair, direction)
+    err = refused(tmp_path, capsys, config, str(config), key, rule,
+                  "items: down = -1, hold = 0, up = 1", extra=extra)
+    assert len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.fmu
+def test_a_real_fmus_enumeration_is_exported_to_ssp(tmp_path, capsys, stair):
+    config = stair_config(tmp_path, stair, 'direction = "hold"')
+    package = tmp_path / "stair.ssp"
+    assert cli_main(["export-ssp", str(config), str(package), "--set", "stair.direction=-1"]) == 0, \
+        capsys.readouterr().err
+    with zipfile.ZipFile(package) as archive:
+        root = ET.fromstring(archive.read("SystemStructure.ssd"))
+    connector = root.find(f".//{{{SSD}}}Connector[@name='direction']")
+    assert connector.get("kind") == "parameter"
+    assert [child.tag for child in connector] == [f"{{{SSC}}}Enumeration"]
+    assert connector[0].get("name") == "stair.Direction"
+    value = root.find(f".//{{{SSV}}}Parameter[@name='direction']/{{{SSV}}}Enumeration")
+    assert value.get("value") == "down" and value.get("name") == "stair.Direction"
+    items = root.findall(f"{{{SSD}}}Enumerations/{{{SSC}}}Enumeration[@name='stair.Direction']/{{{SSC}}}Item")
+    assert [(item.get("name"), item.get("value")) for item in items] == [("down", "-1"), ("hold", "0"), ("up", "1")]
+    # the Integer output stays an Integer
+    assert root.find(f".//{{{SSD}}}Connector[@name='counter']/{{{SSC}}}Integer") is not None
+
+
 # ------------------------------------------------------------------------- where start values go
 
 def test_start_values_where_fmi2_allows_them(tmp_path, capsys, crafted):

@@ -161,5 +161,8 @@ def failure_summary(message: str) -> str:
 
 def did_you_mean(word: str, choices) -> str:
     """`` (did you mean 'x'?)`` for the closest of `choices` to `word`, or an empty string."""
-    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    choices = list(choices)
+    # a difference of case only: difflib's ratio misses it in short words ('Up' and 'up': 0.5)
+    same = [choice for choice in choices if choice.lower() == word.lower() and choice != word]
+    close = same or difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
     return f" (did you mean '{close[0]}'?)" if close else ""

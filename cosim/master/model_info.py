@@ -320,6 +320,11 @@ def _check_item(value: int, var: VariableInfo) -> int:
     return value
 
 
+def _check_enumeration_value(value: int, var: VariableInfo) -> int:
+    # the declared items first, so that any value outside them is answered with the items
+    return _check_int32(_check_item(value, var), "Enumeration")
+
+
 def _enumeration_from_name(text: str, var: VariableInfo) -> int:
     for name, value in var.items:
         if name == text:
@@ -352,7 +357,7 @@ def parse_value(text: str, var: VariableInfo | str) -> bool | int | float | str:
             number = int(stripped)
         except ValueError:
             return _enumeration_from_name(stripped, var)
-        return _check_item(_check_int32(number, var_type), var)
+        return _check_enumeration_value(number, var)
     if var_type in ("Integer", "Enumeration"):
         return _check_int32(int(stripped), var_type)
     if var_type == "Boolean":
@@ -384,8 +389,9 @@ def coerce_start(value: Any, var: VariableInfo) -> bool | int | float | str:
     if var.type in ("Integer", "Enumeration"):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"an {var.type} needs an integer, got {value!r}")
-        value = _check_int32(int(value), var.type)
-        return _check_item(value, var) if var.type == "Enumeration" else value
+        if var.type == "Enumeration":
+            return _check_enumeration_value(int(value), var)
+        return _check_int32(int(value), var.type)
     if var.type == "Boolean":
         if not isinstance(value, bool):
             raise ValueError(f"a Boolean needs true or false, got {value!r}")
