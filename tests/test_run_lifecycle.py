@@ -421,7 +421,7 @@ def test_a_folder_without_room_for_the_planned_result_is_refused(fmus, tmp_path,
     # 100,001 rows x 4 columns x 25 bytes = 10.0 MB, plus 1 MB for run.json
     _assert_refused(capsys, status, f"{out}: the planned result needs up to 11.0 MB (100001 rows x 4 columns",
                     "but 3.0 MB are free; the output folder must have room for the planned result")
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # refused: the folder the command made is removed again
     # a short run fits
     assert cli_main(["run", str(write_config(tmp_path, fmus)), "--out", str(out)]) == 0
 

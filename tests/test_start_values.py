@@ -40,9 +40,9 @@ def refused(tmp_path, capsys, config, *fragments, extra=()):
     assert "Traceback" not in err
     for fragment in fragments:
         assert fragment in err, f"{fragment!r} not in {err!r}"
-    # the output folder is made (and probed) before the FMUs initialise; nothing is written
-    left = [path.name for path in out.iterdir() if path.name != ".cosim.lock"] if out.exists() else []
-    assert not left, left
+    # the output folder is made (and probed) before the FMUs initialise; a refused run removes
+    # it again, with its lock file: nothing is left
+    assert not out.exists(), sorted(path.name for path in out.iterdir())
     return err
 
 
@@ -309,6 +309,79 @@ def test_a_setter_that_refuses_a_start_value_is_a_config_error(tmp_path, capsys,
     with pytest.raises(ParameterError) as caught:
         cosim.simulate(cosim.load_system(ball_system(tmp_path, "gain = 0.0")))
     assert isinstance(caught.value, ConfigError) and caught.value.function == "fmi2SetReal"
+
+
+# ------------------------------------------------------------------------- what a refused run leaves
+
+def test_a_refused_run_removes_the_folders_it_made(tmp_path, capsys, ball_module):
+    out = tmp_path / "a" / "b" / "out"
+    status, err = run([ball_system(tmp_path, "gain = -1.0"), "--out", out], capsys)
+    assert status == 2 and "gain: must be > 0" in err, err
+    assert not (tmp_path / "a").exists()
+    # the API does the same for the folders it makes itself
+    with pytest.raises(ParameterError):
+        cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = 0.0")), out)
+    assert not (tmp_path / "a").exists()
+
+
+def test_a_refused_run_in_a_used_folder_leaves_what_others_put_there(tmp_path, capsys, ball_module):
+    from cosim.master.output_folder import LOCK_NAME
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    status, err = run([ball_system(tmp_path, "gain = -1.0"), "--out", out], capsys)
+    assert status == 2, err
+    assert sorted(path.name for path in out.iterdir()) == ["notes.txt"]
+    # a folder made by this run, that something else was put into meanwhile, stays too
+    inner = tmp_path / "made" / "out"
+
+    def add_a_file(self):
+        (inner.parent / "other.txt").write_text("someone else's")
+        raise ValueError("gain: must be > 0, got -1.0")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ball_module.Ball, "_set_gain", lambda self, value: add_a_file(self))
+        with pytest.raises(ParameterError):
+            cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = -1.0")), inner)
+    assert not inner.exists() and sorted(p.name for p in inner.parent.iterdir()) == ["other.txt"]
+    # an earlier run's lock file is not this run's to remove: it stays, empty and unlocked
+    assert cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = 2.0")), out).completed
+    with pytest.raises(ParameterError):
+        cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = -1.0")), out)
+    assert sorted(path.name for path in out.iterdir()) == [LOCK_NAME, "notes.txt"]
+    assert (out / LOCK_NAME).read_text() == ""
+
+
+def test_a_lock_taken_on_a_removed_lock_file_is_taken_again(tmp_path, monkeypatch):
+    """The run holding the lock removes its lock file (refused) just as another run opens it:
+    the second run locks the removed file, sees that, and locks the new one."""
+    import fcntl
+    import os
+
+    from cosim.master import output_folder
+    from cosim.master.output_folder import OutputLock
+
+    first = OutputLock(tmp_path).acquire()
+    assert first.created
+    real_flock = fcntl.flock
+    calls = []
+
+    def flock(fd, operation):
+        calls.append(os.fstat(fd).st_ino)
+        if len(calls) == 1:
+            first.release(remove=True)  # between the second run's open and its flock
+        return real_flock(fd, operation)
+
+    monkeypatch.setattr(output_folder.fcntl, "flock", flock)
+    second = OutputLock(tmp_path).acquire()
+    try:
+        # locked twice: the removed file (opened, not created), then a new one (created);
+        # the inode number itself may be reused, so it proves nothing
+        assert len(calls) == 2 and second.created
+        assert os.path.samestat(os.fstat(second._fd), os.stat(tmp_path / output_folder.LOCK_NAME))
+    finally:
+        second.release()
 
 
 # ------------------------------------------------------------------------- our FMUs refusing

@@ -22,7 +22,7 @@ from .errors import ConfigError, SimulationError, SimulationTerminated
 from .execution import Execution, planned_sample_count
 from .interrupts import DeferredInterrupts
 from .observers import Observer, ProgressBar, TimeSeriesRecorder
-from .output_folder import OutputLock, check_output_folder
+from .output_folder import OutputLock, check_output_folder, missing_folders, remove_empty_folders
 from .results import MANIFEST_FORMAT, ResultStream, SimulationResult, manifest, write_manifest
 
 __all__ = ["simulate", "run_to_directory", "RUN_SIGNALS"]
@@ -145,6 +145,12 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
        ``interrupted``), the sha256 of ``result.csv`` and, for a run that an FMU ended
        early, ``stopped_early``.
 
+    A run refused as a bad configuration (ConfigError: the folder cannot be written, or an
+    FMU refuses its parameters at initialisation) leaves no trace of itself: no
+    ``result.csv.partial``, no ``run.json``, no ``.cosim.lock`` that it created, and no
+    folder that it created, if that folder is empty again.  An earlier run's ``result.csv``
+    and ``run.json`` in that folder were removed in step 3 and stay removed.
+
     SIGINT, SIGTERM and SIGHUP are deferred from the first check to the last byte written:
     the first asks the run to stop after the current step (status ``interrupted``), later
     ones are ignored, so the files are never left half-written.  A process that is killed
@@ -176,52 +182,81 @@ def run_to_directory(system: SystemDescription, out_dir: str | Path, *,
     """
     out = Path(out_dir)
     columns = system.recorded_variables()
+    created = missing_folders(out)
     with DeferredInterrupts(RUN_SIGNALS):
-        check_output_folder(out, rows=planned_sample_count(system), columns=len(columns))
-        with OutputLock(out, command=command):
-            stream = ResultStream(out / "result.csv", columns=columns)
-            try:
-                stream.open()
-                write_manifest(out / "run.json", {
-                    "format": MANIFEST_FORMAT, "status": "running", "completed": False, "partial": True,
-                    "pid": os.getpid(), "command": None if command is None else list(command),
-                    "files": {"result": {"path": stream.partial_path.name}}})
-                (out / "result.csv").unlink(missing_ok=True)
-            except OSError as exc:
-                stream.discard()
-                raise ConfigError(f"cannot write into the output folder ({exc.strerror or exc}); "
-                                  "the output folder must be a writable directory", source=str(out)) from None
-            try:
-                outcome = _execute(system, observers=[stream, *observers], progress=progress,
-                                   signals=RUN_SIGNALS)
-            except ConfigError:
-                # an FMU refused its parameters (ParameterError): a bad configuration, so
-                # nothing is left described as a run
-                stream.discard()
-                (out / "run.json").unlink(missing_ok=True)
-                raise
-            finally:
-                try:
-                    stream.close()
-                    write_error = None
-                except OSError as exc:
-                    write_error = exc
-            error, completed = outcome.error, outcome.completed
-            if write_error is not None and error is None:
-                error = SimulationError(f"cannot write {stream.partial_path}: {write_error}; "
-                                        "the samples up to the last flush are in it")
-                completed = False
-            result = SimulationResult(
-                completed=completed, error=error, steps=outcome.steps, wall_time=outcome.wall_time,
-                system=system, interrupted=outcome.interrupted, started_at=outcome.started_at,
-                sample_count=stream.sample_count, last_time=stream.last_time, columns=tuple(columns),
-                stopped_early=outcome.stopped_early, result_path=stream.final_path, recorded=None)
-            files = {"result": {"path": stream.final_path.name, "sha256": stream.sha256,
-                                "bytes": stream.bytes_written}}
-            try:
-                write_manifest(out / "run.json", manifest(result, command=command, files=files))
-            except OSError as exc:
-                _log.error("cannot write %s: %s", out / "run.json", exc)
-                result = dataclasses.replace(result, completed=False, error=SimulationError(
-                    f"cannot write {out / 'run.json'}: {exc}"))
+        try:
+            check_output_folder(out, rows=planned_sample_count(system), columns=len(columns))
+            lock = OutputLock(out, command=command).acquire()
+        except ConfigError:
+            remove_empty_folders(created)
+            raise
+        refused = True  # until the run has an outcome: a ConfigError leaves no trace of it
+        try:
+            result = _run_in_locked_folder(system, out, columns, observers=observers, progress=progress,
+                                           command=command)
+            refused = False
+        finally:
+            lock.release(remove=refused)
+            if refused:
+                remove_empty_folders(created)
     return result
+
+
+def _run_in_locked_folder(system: SystemDescription, out: Path, columns, *, observers, progress,
+                          command) -> SimulationResult:
+    """Steps 3-5 of :func:`run_to_directory`; a ConfigError (a folder that cannot be written, an
+    FMU refusing its parameters) removes what this run wrote before it propagates."""
+    stream = ResultStream(out / "result.csv", columns=columns)
+    try:
+        stream.open()
+        write_manifest(out / "run.json", {
+            "format": MANIFEST_FORMAT, "status": "running", "completed": False, "partial": True,
+            "pid": os.getpid(), "command": None if command is None else list(command),
+            "files": {"result": {"path": stream.partial_path.name}}})
+        (out / "result.csv").unlink(missing_ok=True)
+    except OSError as exc:
+        _discard(stream, out)
+        raise ConfigError(f"cannot write into the output folder ({exc.strerror or exc}); "
+                          "the output folder must be a writable directory", source=str(out)) from None
+    try:
+        outcome = _execute(system, observers=[stream, *observers], progress=progress,
+                           signals=RUN_SIGNALS)
+    except ConfigError:
+        # an FMU refused its parameters (ParameterError): a bad configuration, so
+        # nothing is left described as a run
+        _discard(stream, out)
+        raise
+    finally:
+        try:
+            stream.close()
+            write_error = None
+        except OSError as exc:
+            write_error = exc
+    error, completed = outcome.error, outcome.completed
+    if write_error is not None and error is None:
+        error = SimulationError(f"cannot write {stream.partial_path}: {write_error}; "
+                                "the samples up to the last flush are in it")
+        completed = False
+    result = SimulationResult(
+        completed=completed, error=error, steps=outcome.steps, wall_time=outcome.wall_time,
+        system=system, interrupted=outcome.interrupted, started_at=outcome.started_at,
+        sample_count=stream.sample_count, last_time=stream.last_time, columns=tuple(columns),
+        stopped_early=outcome.stopped_early, result_path=stream.final_path, recorded=None)
+    files = {"result": {"path": stream.final_path.name, "sha256": stream.sha256,
+                        "bytes": stream.bytes_written}}
+    try:
+        write_manifest(out / "run.json", manifest(result, command=command, files=files))
+    except OSError as exc:
+        _log.error("cannot write %s: %s", out / "run.json", exc)
+        result = dataclasses.replace(result, completed=False, error=SimulationError(
+            f"cannot write {out / 'run.json'}: {exc}"))
+    return result
+
+
+def _discard(stream: ResultStream, out: Path) -> None:
+    """Remove the partial result and the "running" run.json of a run refused before it ran."""
+    stream.discard()
+    try:
+        (out / "run.json").unlink(missing_ok=True)
+    except OSError as exc:
+        _log.warning("cannot remove %s: %s", out / "run.json", exc)
