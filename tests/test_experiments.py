@@ -266,6 +266,60 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
     assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)
 
 
+def _refusing_paper_config(tmp_path: Path, fmus: dict) -> Path:
+    """experiments/paper.toml with R = 1, which breaks condition (33), R <= 2 rho^2, for every rho."""
+    text = (Path(__file__).resolve().parents[1] / "experiments" / "paper.toml").read_text()
+    for name in ("PendulumPlant", "RNFCController"):
+        text = text.replace(f'"../build/fmus/{name}.fmu"', '"' + Path(fmus[name]).as_posix() + '"')
+    assert text.count("\nrho = ") == 1
+    text = text.replace("\nrho = ", "\nr_weight = 1.0\nrho = ")
+    config = tmp_path / "refusing.toml"
+    config.write_text(text)
+    return config
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("command, case, extra", [
+    ("paper", "rho_0.04", ["--step-size", "0.005", "--stop-time", "0.1", "--settle-time", "0.05",
+                           "--rho", "0.04", "0.12", "--extra-rho", "--no-ablation", "--jobs", "2"]),
+    ("step-study", "gauss-seidel_rho_0.04_h_5ms", ["--rho", "0.04", "--steps", "5", "10", "--stop-time", "0.1",
+                                                    "--settle-time", "0.05", "--no-bisect", "--jobs", "2"]),
+])
+def test_a_case_whose_parameters_an_fmu_refuses_exits_2_in_one_line(built_fmus, tmp_path, command, case, extra):
+    import subprocess
+    import sys
+
+    config = _refusing_paper_config(tmp_path, built_fmus)
+    out = tmp_path / "made" / "out"
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    # in a child with a timeout: the worker's ParameterError once failed to unpickle in the pool's
+    # result thread, and the command then waited for ever
+    child = subprocess.run([sys.executable, "-m", "cosim.cli", command, "--config", str(config), "--out", str(out),
+                            "--fmu-dir", str(fmu_dir), *extra], capture_output=True, text=True, timeout=240)
+    assert child.returncode == 2, child.stderr
+    lines = child.stderr.strip().splitlines()
+    assert lines == [f"rnfc-cosim {command}: error: {config}: instances.controller.parameters.r_weight: "
+                     f"case {case}: instance 'controller' refuses its parameters: r_weight: condition (33) "
+                     "requires R <= 2 rho^2 = 0.0032, got 1.0"], child.stderr
+    # a bad configuration: no "running" manifest, and the --out folders the command made are gone
+    assert not (tmp_path / "made").exists()
+
+
+def test_cosim_errors_survive_pickling_with_their_attributes():
+    """Worker processes raise them to their parent (the pool pickles them)."""
+    import pickle
+
+    from cosim.master.errors import ConfigError, FMICallError, ParameterError, SimulationTerminated
+
+    errors = [ParameterError("refuses", instance="controller", function="fmi2SetReal", source="a.toml", key="k"),
+              ConfigError("bad", source="a.toml", key="x.y"),
+              FMICallError("failed", function="fmi2DoStep", status="fatal", instance="plant", time=1.5, log=["l"]),
+              SimulationTerminated("ended", instance="stair", time=9.0)]
+    for error in errors:
+        copy = pickle.loads(pickle.dumps(error))
+        assert type(copy) is type(error) and str(copy) == str(error) and copy.__dict__ == error.__dict__
+
+
 # ----------------------------------------------------------------------------- partial summaries (no FMUs)
 
 def _summary(name: str, group: str, rho: float, *, completed: bool, error: float, stopped_at: float = 20.0):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
 
@@ -76,6 +77,22 @@ def prepare_output_dir(path, option: str = "--out") -> Path:
         reason = getattr(exc, "strerror", None) or str(exc)
         raise UsageError(f"{option} {path}: cannot write there ({reason})") from None
     return path
+
+
+@contextlib.contextmanager
+def refused_leaves_no_folder(path):
+    """Within: the output folder `path` (and parents) that this command makes are removed
+    again, if empty, when the command is refused (ConfigError or UsageError: exit 2), as a
+    refused ``cp`` or ``tar -x`` leaves no half-made target.  The folders are noted on entry."""
+    from ..master.errors import ConfigError, UsageError
+    from ..master.output_folder import missing_folders, remove_empty_folders
+
+    created = missing_folders(Path(path))
+    try:
+        yield
+    except (ConfigError, UsageError):
+        remove_empty_folders(created)
+        raise
 
 
 def prepare_output_file(path, option: str) -> Path:

@@ -70,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
 
     from ..experiments.paper import PaperSettings, check_paper_settings, run_paper
     from ..experiments.runner import check_paper_config
-    from ._options import prepare_output_dir
+    from ._options import prepare_output_dir, refused_leaves_no_folder
 
     settings = PaperSettings(
         out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, step_size=args.step_size,
@@ -81,9 +81,11 @@ def main(args: argparse.Namespace) -> int:
     check_paper_settings(settings)  # UsageError -> exit 2 (cosim.cli)
     check_paper_config(settings.config)  # ConfigError -> exit 2
     prepare_output_dir(settings.fmu_dir, "--fmu-dir")
-    prepare_output_dir(settings.out_dir, "--out")
     try:
-        result = run_paper(settings, progress=None, command=_command(settings))
+        # an FMU refusing a case's parameters (exit 2) removes the --out folders made here
+        with refused_leaves_no_folder(settings.out_dir):
+            prepare_output_dir(settings.out_dir, "--out")
+            result = run_paper(settings, progress=None, command=_command(settings))
     except (RuntimeError, SimulationError) as exc:
         _log.debug("the paper's experiment failed", exc_info=True)
         print(f"rnfc-cosim paper: failed: {str(exc).splitlines()[0]}", file=sys.stderr)

@@ -72,21 +72,14 @@ def main(args: argparse.Namespace) -> int:
     # stop: one during loading is taken before the first instance is made (status "interrupted")
     with DeferredInterrupts(RUN_SIGNALS):
         from .. import load_system, run_to_directory
-        from ..master.errors import ConfigError
-        from ..master.output_folder import missing_folders, remove_empty_folders
-        from ._options import prepare_output_dir
+        from ._options import prepare_output_dir, refused_leaves_no_folder
 
         system = apply_overrides(load_system(args.config), args)
         out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
-        created = missing_folders(out)
-        prepare_output_dir(out)  # UsageError (exit 2) before anything runs
-        try:
+        # exit 2 from here (an FMU refusing its parameters) removes the folders made here
+        with refused_leaves_no_folder(out):
+            prepare_output_dir(out)  # UsageError (exit 2) before anything runs
             result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
-        except ConfigError:
-            # exit 2, a bad configuration (an FMU refusing its parameters): as for any refused
-            # command, the folders this command made are removed again if nothing is in them
-            remove_empty_folders(created)
-            raise
         return _report(result, out)
 
 

@@ -68,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
 
     from ..experiments.runner import check_paper_config
     from ..experiments.step_study import StepStudySettings, check_step_study_settings, run_step_study
-    from ._options import prepare_output_dir
+    from ._options import prepare_output_dir, refused_leaves_no_folder
 
     settings = StepStudySettings(
         out_dir=args.out, fmu_dir=args.fmu_dir, config=args.config, rhos=tuple(args.rho), couplings=tuple(args.coupling),
@@ -78,9 +78,11 @@ def main(args: argparse.Namespace) -> int:
     check_step_study_settings(settings)  # UsageError -> exit 2 (cosim.cli)
     check_paper_config(settings.config)  # ConfigError -> exit 2
     prepare_output_dir(settings.fmu_dir, "--fmu-dir")
-    prepare_output_dir(settings.out_dir, "--out")
     try:
-        result = run_step_study(settings, progress=None, command=_command(settings))
+        # an FMU refusing a case's parameters (exit 2) removes the --out folders made here
+        with refused_leaves_no_folder(settings.out_dir):
+            prepare_output_dir(settings.out_dir, "--out")
+            result = run_step_study(settings, progress=None, command=_command(settings))
     except (RuntimeError, SimulationError) as exc:
         _log.debug("the step study failed", exc_info=True)
         print(f"rnfc-cosim step-study: failed: {str(exc).splitlines()[0]}", file=sys.stderr)

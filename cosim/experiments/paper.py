@@ -31,7 +31,7 @@ from typing import Sequence
 import numpy as np
 
 from .. import __version__
-from ..master.errors import UsageError
+from ..master.errors import ParameterError, UsageError
 from ..master.results import atomic_write_bytes
 from ..master.description import SystemDescription
 from ..master.model_info import parse_value
@@ -357,6 +357,11 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     files: dict[str, Path] = {}
     try:
         runs = run_cases(system, cases, jobs=settings.jobs, progress=progress, description="paper")
+    except ParameterError:
+        # an FMU refused a case's parameters: a bad configuration (exit 2), not a run, so
+        # no manifest is left saying "running" (nothing else was written yet)
+        manifest_path.unlink(missing_ok=True)
+        raise
     except CasesInterrupted as interrupt:
         for run in interrupt.finished:
             files[f"trace:{run.case.name}"] = _write_case_trace(out, run)

@@ -17,7 +17,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..master.errors import ConfigError, failure_summary
+from ..master.errors import ConfigError, ParameterError, failure_summary
 from ..master.description import SystemDescription
 from ..master.loading import load_system, system_from_dict
 
@@ -305,6 +305,10 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
     ConfigError
         If a case sets an unknown variable or a value of the wrong type (checked before
         anything runs).
+    ParameterError
+        If an FMU refuses a case's parameters at initialisation (a ConfigError, exit 2):
+        "case NAME: instance '...' refuses its parameters: VARIABLE: rule", keyed by the
+        variable; the other cases are stopped.
     CasesInterrupted
         On Ctrl-C, with the runs that had finished (the workers are stopped).
     """
@@ -328,7 +332,7 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
             try:
                 for index, handle in pending:
                     # kept before it is reported: a Ctrl-C during the report keeps the run
-                    runs[index] = handle.get()
+                    runs[index] = _case_outcome(handle, cases[index])
                     _report(runs[index], bar, failure_level)
             except KeyboardInterrupt:
                 raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
@@ -340,6 +344,16 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
         if bar is not None:
             bar.close()
     return [runs[index] for index in range(len(cases))]
+
+
+def _case_outcome(handle, case: Case) -> CaseRun:
+    """The worker's CaseRun; an FMU that refused the case's parameters (ParameterError, a
+    bad configuration: exit 2) is raised again as one line that names the case."""
+    try:
+        return handle.get()
+    except ParameterError as exc:
+        raise ParameterError(f"case {case.name}: {exc.rule}", instance=exc.instance, function=exc.function,
+                             source=exc.source, key=exc.key) from None
 
 
 def _report(run: CaseRun, bar, failure_level: int) -> None:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .. import __version__
 from ..master.description import ALGORITHMS
-from ..master.errors import UsageError
+from ..master.errors import ParameterError, UsageError
 from ..master.results import atomic_write_bytes
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
@@ -348,6 +348,12 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
     _write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
     try:
         return _study(settings, system, out, header, started, command, progress)
+    except ParameterError:
+        # an FMU refused a case's parameters: a bad configuration (exit 2), not a study, so
+        # no manifest is left saying "running" (the grid's first runs find it: nothing else
+        # was written yet)
+        (out / "manifest.json").unlink(missing_ok=True)
+        raise
     except KeyboardInterrupt as interrupt:  # CasesInterrupted from the master runs, or the in-process bisection
         # the master runs that came back are findings worth keeping: step_study.csv holds them
         finished = interrupt.finished if isinstance(interrupt, CasesInterrupted) else []

@@ -11,7 +11,24 @@ import difflib
 
 
 class CosimError(Exception):
-    """Base class of every error raised by :mod:`cosim`."""
+    """Base class of every error raised by :mod:`cosim`.
+
+    The errors pickle (a worker process of ``paper`` or ``step-study`` raises them to its
+    parent) with their attributes, although their constructors take keyword-only arguments.
+    """
+
+    def __reduce__(self):
+        # Exception pickles as cls(*args): a ParameterError(message) without its keyword-only
+        # arguments fails to unpickle, in the pool's result thread, which then dies and leaves
+        # the parent waiting for ever.  So pickle the built error, not its arguments.
+        return _restore_error, (type(self), self.args, self.__dict__)
+
+
+def _restore_error(cls: type, args: tuple, state: dict) -> CosimError:
+    error = cls.__new__(cls)
+    error.args = args
+    error.__dict__.update(state)
+    return error
 
 
 class ConfigError(CosimError, ValueError):
