@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -121,14 +122,19 @@ def test_instantiate_free_cycles_leave_no_class_behind(built_fmus):
 
 def test_instantiate_free_python_allocations_per_cycle(built_fmus):
     """Python-level growth per cycle of both FMUs: 9.6 kB before (a new slave class per
-    instantiate), about 3.6 kB now, 2.2 kB of it what pythonfmu's C wrapper compiles and
-    keeps (measured)."""
+    instantiate); now only what pythonfmu 0.7.0's C wrapper leaks inside fmi2Instantiate,
+    about 2.1 kB and 28 blocks (2 x: 5 class reprs, 6 byte strings, the resources path, the
+    MRO list and its item array), and nothing that grows anywhere else (measured)."""
+    import linecache
+
     system = system_from_dict(paper_like(built_fmus), source="leaks")
-    for _ in range(20):
-        _cycle(system)
-    gc.collect()
     tracemalloc.start()
     try:
+        # warm up while tracing: what the first cycles allocate once (caches, the interned
+        # strings' table) and what they free of earlier allocations then stays out of the slope
+        for _ in range(20):
+            _cycle(system)
+        gc.collect()
         start = tracemalloc.take_snapshot()
         cycles = 100
         for _ in range(cycles):
@@ -137,28 +143,115 @@ def test_instantiate_free_python_allocations_per_cycle(built_fmus):
         end = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    growth = sum(stat.size_diff for stat in end.compare_to(start, "filename")) / cycles
-    assert growth < 5500, f"{growth:.0f} bytes per instantiate/free cycle"
+    wrapper, elsewhere = [0, 0], 0
+    for stat in end.compare_to(start, "lineno"):
+        frame = stat.traceback[0]
+        if "fmi2Instantiate" in linecache.getline(frame.filename, frame.lineno) and \
+                Path(frame.filename).name == "slaves.py":  # no Python frame inside the wrapper
+            wrapper[0] += stat.size_diff
+            wrapper[1] += stat.count_diff
+        else:
+            elsewhere += stat.size_diff
+    assert 1500 < wrapper[0] / cycles < 2700 and 26 <= wrapper[1] / cycles <= 30, wrapper
+    assert elsewhere / cycles < 600, f"{elsewhere / cycles:.0f} bytes per cycle outside fmi2Instantiate"
 
 
 @pytest.mark.slow
 def test_rss_over_2000_instantiate_free_cycles(built_fmus):
-    """RSS per cycle of both FMUs: 10.8 KiB before, about 5.2 KiB now (measured)."""
+    """RSS per cycle of both FMUs, once warm: about 2.2 KiB, what pythonfmu's wrapper leaks
+    (10.8 KiB before the slave module stopped defining its class; measured)."""
     system = system_from_dict(paper_like(built_fmus), source="leaks")
 
     def rss_kib():
         with open("/proc/self/statm") as statm:
             return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1024
 
-    for _ in range(50):
+    # the first few hundred cycles grow the allocators' arenas once: the slope is taken after
+    for _ in range(500):
         _cycle(system)
     gc.collect()
     start = rss_kib()
-    for _ in range(2000):
+    for _ in range(1500):
         _cycle(system)
     gc.collect()
-    per_cycle = (rss_kib() - start) / 2000
-    assert per_cycle < 7.5, f"RSS grew {per_cycle:.2f} KiB per instantiate/free cycle"
+    per_cycle = (rss_kib() - start) / 1500
+    assert per_cycle < 3.5, f"RSS grew {per_cycle:.2f} KiB per instantiate/free cycle"
+
+
+_CYCLES_HOST = r"""
+import json, sys
+from cosim.master.execution import Execution
+from cosim.master.loading import system_from_dict
+system = system_from_dict(json.loads(sys.argv[1]), source="leaks")
+for _ in range(int(sys.argv[2])):
+    with Execution(system) as execution:
+        execution.initialize()
+        execution.step()
+"""
+
+_LOSS_RECORD = re.compile(r"==\d+== ([\d,]+) (?:\(([\d,]+) direct, [\d,]+ indirect\) )?bytes in ([\d,]+) blocks "
+                          r"are definitely lost in loss record")
+_FRAME = re.compile(r"==\d+==    (?:at|by) 0x[0-9A-Fa-f]+: (.*)")
+
+
+def _definitely_lost(report: str) -> dict[tuple[str, ...], tuple[int, int]]:
+    """valgrind's definitely-lost records: {call stack: (bytes, blocks)}."""
+    records: dict[tuple[str, ...], tuple[int, int]] = {}
+    lines = report.splitlines()
+    for i, line in enumerate(lines):
+        match = _LOSS_RECORD.search(line)
+        if not match:
+            continue
+        frames = []
+        for following in lines[i + 1:]:
+            frame = _FRAME.search(following)
+            if not frame:
+                break
+            frames.append(frame.group(1).split(" (")[0])
+        size = int((match.group(2) or match.group(1)).replace(",", ""))
+        blocks = int(match.group(3).replace(",", ""))
+        old = records.get(tuple(frames), (0, 0))
+        records[tuple(frames)] = (old[0] + size, old[1] + blocks)
+    return records
+
+
+@pytest.mark.slow
+def test_the_per_cycle_native_growth_is_all_in_pythonfmus_instantiate(built_fmus, tmp_path):
+    """valgrind over N and 2N instantiate/free cycles of both FMUs (docs/loading-and-limits.md):
+    every block lost per cycle is allocated in pythonfmu 0.7.0's PySlaveInstance constructor
+    (its findClass), 12 per FMU instantiate; nothing in the master, fmpy or our adapters."""
+    import json
+    import shutil
+
+    from conftest import running_in_ci
+
+    valgrind = shutil.which("valgrind")
+    if valgrind is None:
+        if running_in_ci():
+            pytest.fail("valgrind is needed for this test in CI")
+        pytest.skip("valgrind not installed")
+    env = {**os.environ, "PYTHONMALLOC": "malloc"}  # let valgrind see every Python allocation
+    few, many = 3, 6
+    runs = {cycles: subprocess.Popen(
+        [valgrind, "--leak-check=full", "--show-leak-kinds=definite", "--num-callers=12",
+         "--undef-value-errors=no", sys.executable, "-c", _CYCLES_HOST, json.dumps(paper_like(built_fmus)),
+         str(cycles)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+        for cycles in (few, many)}
+    reports = {cycles: process.communicate(timeout=900) for cycles, process in runs.items()}
+    for cycles, process in runs.items():
+        assert process.returncode == 0, reports[cycles][1][-3000:]
+    before, after = _definitely_lost(reports[few][1]), _definitely_lost(reports[many][1])
+    growth = {stack: (after.get(stack, (0, 0))[0] - before.get(stack, (0, 0))[0],
+                      after.get(stack, (0, 0))[1] - before.get(stack, (0, 0))[1])
+              for stack in set(before) | set(after)}
+    inside = [value for stack, value in growth.items() if any("PySlaveInstance::PySlaveInstance" in f for f in stack)]
+    outside = {stack: value for stack, value in growth.items()
+               if value[0] and not any("PySlaveInstance::PySlaveInstance" in f for f in stack)}
+    assert not outside, outside
+    blocks = sum(value[1] for value in inside) / (many - few)
+    size = sum(value[0] for value in inside) / (many - few)
+    # 2 FMUs x (5 class reprs + 6 UTF-8 byte strings + the resources path): pythonfmu's leak as measured
+    assert blocks == 24 and 1500 < size < 2500, (blocks, size)
 
 
 def _extract_then_wait(fmu: str) -> str:
