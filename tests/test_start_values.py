@@ -40,9 +40,9 @@ def refused(tmp_path, capsys, config, *fragments, extra=()):
     assert "Traceback" not in err
     for fragment in fragments:
         assert fragment in err, f"{fragment!r} not in {err!r}"
-    # the output folder is made (and probed) before the FMUs initialise; nothing is written
-    left = [path.name for path in out.iterdir() if path.name != ".cosim.lock"] if out.exists() else []
-    assert not left, left
+    # the output folder is made (and probed) before the FMUs initialise; a refused run removes
+    # it again, with its lock file: nothing is left
+    assert not out.exists(), sorted(path.name for path in out.iterdir())
     return err
 
 
@@ -110,6 +110,91 @@ def test_enumerations_are_exported_to_ssp_as_enumeration(tmp_path, crafted):
     assert children.index(f"{{{SSD}}}Enumerations") == children.index(f"{{{SSD}}}System") + 1
     items = root.findall(f"{{{SSD}}}Enumerations/{{{SSC}}}Enumeration[@name='m.Mode']/{{{SSC}}}Item")
     assert [(item.get("name"), item.get("value")) for item in items] == [("off", "0"), ("slow", "1"), ("fast", "4")]
+
+
+# ------------------------------------------------------------------------- Enumerations in a real FMU
+
+@pytest.fixture(scope="module")
+def stair(tmp_path_factory):
+    from c_fmus import build_stair, c_compiler
+
+    if c_compiler() is None:
+        pytest.skip("no C compiler (cc, gcc or clang); .ci/run installs gcc")
+    return build_stair(tmp_path_factory.mktemp("stair_enum"))
+
+
+def stair_config(tmp_path: Path, stair: Path, direction: str = "") -> Path:
+    config = tmp_path / "stair.toml"
+    config.write_text(textwrap.dedent(f'''\
+        [experiment]
+        stop_time = 3.0
+        step_size = 0.5
+        [instances.stair]
+        fmu = "{stair.as_posix()}"
+        [instances.stair.parameters]
+        {direction}
+        [output]
+        variables = ["stair.counter", "stair.direction"]
+    '''))
+    return config
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("direction, extra, value", [
+    ("", [], 1),  # the FMU's start value, up
+    ('direction = "down"', [], -1),
+    ("direction = 0", [], 0),
+    ("", ["--set", "stair.direction=down"], -1),
+    ('direction = "down"', ["--set", "stair.direction=0"], 0),
+    ("", ["--set", "stair.direction=-1"], -1),
+])
+def test_an_enumeration_reaches_the_fmu_through_fmi2SetInteger(tmp_path, capsys, stair, direction, extra, value):
+    from cosim.master.results import read_csv
+
+    out = tmp_path / "out"
+    status, err = run([stair_config(tmp_path, stair, direction), "--out", out, *extra], capsys)
+    assert status == 0, err
+    data = read_csv(out / "result.csv")
+    # read back by fmi2GetInteger, and used by the FMU: the counter adds it at each second
+    assert list(data["stair.direction"]) == [value] * 7
+    assert list(data["stair.counter"]) == [1, 1, 1 + value, 1 + value, 1 + 2 * value, 1 + 2 * value, 1 + 3 * value]
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("direction, extra, key, rule", [
+    ("direction = 2", [], "instances.stair.parameters.direction", "2 is not a value of Direction"),
+    # beyond Int32 too, the answer is the declared items
+    ("direction = -2147483649", [], "instances.stair.parameters.direction", "-2147483649 is not a value of Direction"),
+    ('direction = "sideways"', [], "instances.stair.parameters.direction", "'sideways' is not an item of Direction"),
+    ('direction = "Up"', [], "instances.stair.parameters.direction", "did you mean 'up'?"),
+    ("", ["--set", "stair.direction=5"], "--set.stair.direction", "5 is not a value of Direction"),
+    ("", ["--set", "stair.direction=hold-on"], "--set.stair.direction", "'hold-on' is not an item of Direction"),
+])
+def test_a_value_outside_the_fmus_items_exits_2(tmp_path, capsys, stair, direction, extra, key, rule):
+    config = stair_config(tmp_path, stair, direction)
+    err = refused(tmp_path, capsys, config, str(config), key, rule,
+                  "items: down = -1, hold = 0, up = 1", extra=extra)
+    assert len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.fmu
+def test_a_real_fmus_enumeration_is_exported_to_ssp(tmp_path, capsys, stair):
+    config = stair_config(tmp_path, stair, 'direction = "hold"')
+    package = tmp_path / "stair.ssp"
+    assert cli_main(["export-ssp", str(config), str(package), "--set", "stair.direction=-1"]) == 0, \
+        capsys.readouterr().err
+    with zipfile.ZipFile(package) as archive:
+        root = ET.fromstring(archive.read("SystemStructure.ssd"))
+    connector = root.find(f".//{{{SSD}}}Connector[@name='direction']")
+    assert connector.get("kind") == "parameter"
+    assert [child.tag for child in connector] == [f"{{{SSC}}}Enumeration"]
+    assert connector[0].get("name") == "stair.Direction"
+    value = root.find(f".//{{{SSV}}}Parameter[@name='direction']/{{{SSV}}}Enumeration")
+    assert value.get("value") == "down" and value.get("name") == "stair.Direction"
+    items = root.findall(f"{{{SSD}}}Enumerations/{{{SSC}}}Enumeration[@name='stair.Direction']/{{{SSC}}}Item")
+    assert [(item.get("name"), item.get("value")) for item in items] == [("down", "-1"), ("hold", "0"), ("up", "1")]
+    # the Integer output stays an Integer
+    assert root.find(f".//{{{SSD}}}Connector[@name='counter']/{{{SSC}}}Integer") is not None
 
 
 # ------------------------------------------------------------------------- where start values go
@@ -224,6 +309,79 @@ def test_a_setter_that_refuses_a_start_value_is_a_config_error(tmp_path, capsys,
     with pytest.raises(ParameterError) as caught:
         cosim.simulate(cosim.load_system(ball_system(tmp_path, "gain = 0.0")))
     assert isinstance(caught.value, ConfigError) and caught.value.function == "fmi2SetReal"
+
+
+# ------------------------------------------------------------------------- what a refused run leaves
+
+def test_a_refused_run_removes_the_folders_it_made(tmp_path, capsys, ball_module):
+    out = tmp_path / "a" / "b" / "out"
+    status, err = run([ball_system(tmp_path, "gain = -1.0"), "--out", out], capsys)
+    assert status == 2 and "gain: must be > 0" in err, err
+    assert not (tmp_path / "a").exists()
+    # the API does the same for the folders it makes itself
+    with pytest.raises(ParameterError):
+        cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = 0.0")), out)
+    assert not (tmp_path / "a").exists()
+
+
+def test_a_refused_run_in_a_used_folder_leaves_what_others_put_there(tmp_path, capsys, ball_module):
+    from cosim.master.output_folder import LOCK_NAME
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    status, err = run([ball_system(tmp_path, "gain = -1.0"), "--out", out], capsys)
+    assert status == 2, err
+    assert sorted(path.name for path in out.iterdir()) == ["notes.txt"]
+    # a folder made by this run, that something else was put into meanwhile, stays too
+    inner = tmp_path / "made" / "out"
+
+    def add_a_file(self):
+        (inner.parent / "other.txt").write_text("someone else's")
+        raise ValueError("gain: must be > 0, got -1.0")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ball_module.Ball, "_set_gain", lambda self, value: add_a_file(self))
+        with pytest.raises(ParameterError):
+            cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = -1.0")), inner)
+    assert not inner.exists() and sorted(p.name for p in inner.parent.iterdir()) == ["other.txt"]
+    # an earlier run's lock file is not this run's to remove: it stays, empty and unlocked
+    assert cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = 2.0")), out).completed
+    with pytest.raises(ParameterError):
+        cosim.run_to_directory(cosim.load_system(ball_system(tmp_path, "gain = -1.0")), out)
+    assert sorted(path.name for path in out.iterdir()) == [LOCK_NAME, "notes.txt"]
+    assert (out / LOCK_NAME).read_text() == ""
+
+
+def test_a_lock_taken_on_a_removed_lock_file_is_taken_again(tmp_path, monkeypatch):
+    """The run holding the lock removes its lock file (refused) just as another run opens it:
+    the second run locks the removed file, sees that, and locks the new one."""
+    import fcntl
+    import os
+
+    from cosim.master import output_folder
+    from cosim.master.output_folder import OutputLock
+
+    first = OutputLock(tmp_path).acquire()
+    assert first.created
+    real_flock = fcntl.flock
+    calls = []
+
+    def flock(fd, operation):
+        calls.append(os.fstat(fd).st_ino)
+        if len(calls) == 1:
+            first.release(remove=True)  # between the second run's open and its flock
+        return real_flock(fd, operation)
+
+    monkeypatch.setattr(output_folder.fcntl, "flock", flock)
+    second = OutputLock(tmp_path).acquire()
+    try:
+        # locked twice: the removed file (opened, not created), then a new one (created);
+        # the inode number itself may be reused, so it proves nothing
+        assert len(calls) == 2 and second.created
+        assert os.path.samestat(os.fstat(second._fd), os.stat(tmp_path / output_folder.LOCK_NAME))
+    finally:
+        second.release()
 
 
 # ------------------------------------------------------------------------- our FMUs refusing

@@ -72,12 +72,14 @@ def main(args: argparse.Namespace) -> int:
     # stop: one during loading is taken before the first instance is made (status "interrupted")
     with DeferredInterrupts(RUN_SIGNALS):
         from .. import load_system, run_to_directory
-        from ._options import prepare_output_dir
+        from ._options import prepare_output_dir, refused_leaves_no_folder
 
         system = apply_overrides(load_system(args.config), args)
         out = Path(args.out) if args.out else Path("results") / f"run-{Path(args.config).stem}"
-        prepare_output_dir(out)  # UsageError (exit 2) before anything runs
-        result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
+        # exit 2 from here (an FMU refusing its parameters) removes the folders made here
+        with refused_leaves_no_folder(out):
+            prepare_output_dir(out)  # UsageError (exit 2) before anything runs
+            result = run_to_directory(system, out, progress=None, command=["rnfc-cosim", *sys.argv[1:]])
         return _report(result, out)
 
 

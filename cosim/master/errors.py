@@ -11,7 +11,24 @@ import difflib
 
 
 class CosimError(Exception):
-    """Base class of every error raised by :mod:`cosim`."""
+    """Base class of every error raised by :mod:`cosim`.
+
+    The errors pickle (a worker process of ``paper`` or ``step-study`` raises them to its
+    parent) with their attributes, although their constructors take keyword-only arguments.
+    """
+
+    def __reduce__(self):
+        # Exception pickles as cls(*args): a ParameterError(message) without its keyword-only
+        # arguments fails to unpickle, in the pool's result thread, which then dies and leaves
+        # the parent waiting for ever.  So pickle the built error, not its arguments.
+        return _restore_error, (type(self), self.args, self.__dict__)
+
+
+def _restore_error(cls: type, args: tuple, state: dict) -> CosimError:
+    error = cls.__new__(cls)
+    error.args = args
+    error.__dict__.update(state)
+    return error
 
 
 class ConfigError(CosimError, ValueError):
@@ -161,5 +178,8 @@ def failure_summary(message: str) -> str:
 
 def did_you_mean(word: str, choices) -> str:
     """`` (did you mean 'x'?)`` for the closest of `choices` to `word`, or an empty string."""
-    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    choices = list(choices)
+    # a difference of case only: difflib's ratio misses it in short words ('Up' and 'up': 0.5)
+    same = [choice for choice in choices if choice.lower() == word.lower() and choice != word]
+    close = same or difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
     return f" (did you mean '{close[0]}'?)" if close else ""
