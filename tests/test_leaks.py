@@ -255,7 +255,7 @@ def test_the_per_cycle_native_growth_is_all_in_pythonfmus_instantiate(built_fmus
 
 
 def _extract_then_wait(fmu: str) -> str:
-    """Pool task: extract an FMU, then wait to be terminated."""
+    """Worker task: extract an FMU, then wait to be stopped."""
     directory = archive.extracted_fmu(Path(fmu), None, max_extracted_bytes=archive.DEFAULT_MAX_EXTRACTED_BYTES)
     Path(directory, "..", "..", "extracted.flag").resolve().write_text(directory)
     time.sleep(300)
@@ -263,22 +263,24 @@ def _extract_then_wait(fmu: str) -> str:
 
 
 def test_terminated_pool_workers_leave_no_extraction_folder(built_fmus, tmp_path, monkeypatch):
-    """Ctrl-C or an error makes the pool terminate() its workers (SIGTERM); they clean up first."""
+    """Ctrl-C or a refused case makes run_cases stop its workers (SIGTERM); they clean up first."""
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-    from cosim.experiments.runner import _worker_started
+    from cosim.experiments.runner import _stop_workers, _worker_started
 
     temp = tmp_path / "tmp"
     temp.mkdir()
     monkeypatch.setenv("TMPDIR", str(temp))
-    pool = multiprocessing.get_context("spawn").Pool(1, initializer=_worker_started)
+    executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_started)
     try:
-        pool.apply_async(_extract_then_wait, (str(built_fmus["PendulumPlant"]),))
+        executor.submit(_extract_then_wait, str(built_fmus["PendulumPlant"]))
         deadline = time.time() + 120
         while not (temp / "extracted.flag").exists() and time.time() < deadline:
             time.sleep(0.1)
         assert extraction_folders(temp), "the worker did not extract the FMU"
     finally:
-        pool.terminate()
-        pool.join()
+        started = time.monotonic()
+        _stop_workers(executor)
+    assert time.monotonic() - started < 15  # not the 300 s the task would sleep
     assert extraction_folders(temp) == []

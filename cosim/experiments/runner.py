@@ -11,13 +11,15 @@ import math
 import logging
 import multiprocessing
 import sys
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..master.errors import ConfigError, ParameterError, failure_summary
+from ..master.errors import ConfigError, ParameterError, SimulationError, failure_summary
 from ..master.description import SystemDescription
 from ..master.loading import load_system, system_from_dict
 
@@ -253,7 +255,7 @@ def _case_system(system: SystemDescription, case: Case) -> SystemDescription:
 
 
 def _worker_started() -> None:
-    """Pool initializer: on SIGTERM (the pool's terminate(), after Ctrl-C or an error) delete
+    """Worker initializer: on SIGTERM (:func:`_stop_workers`, after Ctrl-C or an error) delete
     this worker's extracted FMUs and exit at once, instead of dying with the folder left."""
     import os
     import signal
@@ -324,33 +326,54 @@ def run_cases(system: SystemDescription, cases: Sequence[Case], *, jobs: int = 1
     runs: dict[int, CaseRun] = {}
     # Worker processes, also for jobs = 1: the FMUs' code then never enters this process's
     # sys.modules, where another build of the same FMU may already be loaded.
-    context = multiprocessing.get_context("spawn")
+    executor = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(cases))),
+                                   mp_context=multiprocessing.get_context("spawn"), initializer=_worker_started)
+    finished = False
     try:
-        with context.Pool(processes=max(1, min(jobs, len(cases))), initializer=_worker_started) as pool:
-            pending = [(index, pool.apply_async(_run_one, (config, system.source, case)))
-                       for index, case in enumerate(cases)]
-            try:
-                for index, handle in pending:
-                    # kept before it is reported: a Ctrl-C during the report keeps the run
-                    runs[index] = _case_outcome(handle, cases[index])
-                    _report(runs[index], bar, failure_level)
-            except KeyboardInterrupt:
-                raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
-            # let the workers exit normally, so that they delete their extracted FMUs (the
-            # with-block's terminate() would kill them with SIGTERM before any clean-up)
-            pool.close()
-            pool.join()
+        pending = [(index, executor.submit(_run_one, config, system.source, case))
+                   for index, case in enumerate(cases)]
+        try:
+            for index, future in pending:
+                # kept before it is reported: a Ctrl-C during the report keeps the run
+                runs[index] = _case_outcome(future, cases[index])
+                _report(runs[index], bar, failure_level)
+        except KeyboardInterrupt:
+            raise CasesInterrupted([runs[index] for index in sorted(runs)]) from None
+        finished = True
     finally:
+        if finished:
+            # the workers exit normally, so that they delete their extracted FMUs
+            executor.shutdown(wait=True)
+        else:
+            _stop_workers(executor)
         if bar is not None:
             bar.close()
     return [runs[index] for index in range(len(cases))]
+
+
+def _stop_workers(executor: ProcessPoolExecutor) -> None:
+    """Cancel the cases not started and end the workers at once (Ctrl-C, a refused case).
+
+    SIGTERM makes each worker delete its extracted FMUs and exit (:func:`_worker_started`).
+    Nothing here waits on the pool's queues: ``multiprocessing.Pool.terminate`` could block
+    for ever there when an idle worker held the task queue's lock (seen under load).
+    """
+    processes = list(executor._processes.values())  # noqa: SLF001 - the executor has no public handle
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 def _case_outcome(handle, case: Case) -> CaseRun:
     """The worker's CaseRun; an FMU that refused the case's parameters (ParameterError, a
     bad configuration: exit 2) is raised again as one line that names the case."""
     try:
-        return handle.get()
+        return handle.result()
+    except BrokenProcessPool as exc:
+        raise SimulationError(f"case {case.name}: the worker process running it died ({exc})") from None
     except ParameterError as exc:
         raise ParameterError(f"case {case.name}: {exc.rule}", instance=exc.instance, function=exc.function,
                              source=exc.source, key=exc.key) from None
