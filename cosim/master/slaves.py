@@ -22,23 +22,20 @@ instance, the FMI function, the status and the instance's recent log lines.
 from __future__ import annotations
 
 import ctypes
-import itertools
 import logging
 import os
-import weakref
 from collections import deque
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from .errors import FMICallError, SimulationError, SimulationTerminated
+from .fmu_log import LOG_LEVELS as _LOG_LEVELS, STATUS_NAMES, register, shared_logger
+from .fmu_log import status_name as _status_name
 from .model_info import ModelInfo, VariableInfo
 
 __all__ = ["Slave", "FMUSlave", "InProcessSlave", "STATUS_NAMES", "value_dtype", "LOG_LINES_KEPT"]
 
-STATUS_NAMES = ("ok", "warning", "discard", "error", "fatal", "pending")
-_LOG_LEVELS = (logging.DEBUG, logging.WARNING, logging.WARNING, logging.ERROR, logging.CRITICAL,
-               logging.INFO)
 #: how many of an instance's most recent log lines are kept for error messages
 LOG_LINES_KEPT = 50
 
@@ -49,10 +46,6 @@ Setter = Callable[[], None]
 def value_dtype(var_type: str) -> np.dtype:
     """The numpy dtype that matches the FMI 2.0 C type of `var_type` (Real -> double, else int)."""
     return np.dtype(np.float64) if var_type == "Real" else np.dtype(np.int32)
-
-
-def _status_name(status: int) -> str:
-    return STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else f"illegal status {status}"
 
 
 class Slave:
@@ -148,36 +141,6 @@ class Slave:
 # FMU through fmpy
 # ----------------------------------------------------------------------------------------
 
-# fmpy's native log proxy (which formats the FMU's printf-style arguments) keeps ONE static
-# pointer to the Python logger last registered, for every FMU in the process.  So all our
-# instances share one logger function that is created once and never freed (a freed ctypes
-# callback would leave that pointer dangling), and it dispatches on the component
-# environment: a token per instance, set in the callbacks structure.
-_LOG_TARGETS: "weakref.WeakValueDictionary[int, Slave]" = weakref.WeakValueDictionary()
-_LOG_TOKENS = itertools.count(1)
-_SHARED_LOGGER: list = []
-
-
-def _dispatch_log(environment, instance_name, status, category, message) -> None:
-    text = (message or b"").decode("utf-8", "replace")
-    category_text = (category or b"").decode("utf-8", "replace")
-    slave = _LOG_TARGETS.get(environment or 0)
-    if slave is not None:
-        slave._log(int(status), category_text, text)
-    else:
-        name = (instance_name or b"?").decode("utf-8", "replace")
-        level = _LOG_LEVELS[status] if 0 <= status < len(_LOG_LEVELS) else logging.ERROR
-        logging.getLogger(f"cosim.fmu.{name}").log(level, "[%s] %s", _status_name(status).upper(), text)
-
-
-def _shared_logger():
-    if not _SHARED_LOGGER:
-        from fmpy.fmi2 import fmi2CallbackLoggerTYPE
-
-        _SHARED_LOGGER.append(fmi2CallbackLoggerTYPE(_dispatch_log))
-    return _SHARED_LOGGER[0]
-
-
 _GETTERS = {"Real": "fmi2GetReal", "Integer": "fmi2GetInteger", "Enumeration": "fmi2GetInteger",
             "Boolean": "fmi2GetBoolean", "String": "fmi2GetString"}
 _SETTERS = {"Real": "fmi2SetReal", "Integer": "fmi2SetInteger", "Enumeration": "fmi2SetInteger",
@@ -213,6 +176,7 @@ class FMUSlave(Slave):
         except Exception as exc:  # fmpy raises plain Exception when the library cannot load
             raise SimulationError(f"cannot load the FMU's shared library: {exc}", instance=name) from exc
         self._functions = self._fmu._functions
+        self._hold_gil = self._made_by_pythonfmu()
         self._component = None
         self._callbacks = None
         reset_pythonfmu_state_at_exit(self._fmu.dll, library)
@@ -222,10 +186,9 @@ class FMUSlave(Slave):
         from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                                fmi2CallbackFunctions)
 
-        token = next(_LOG_TOKENS)
-        _LOG_TARGETS[token] = self
+        token = register(self)
         callbacks = fmi2CallbackFunctions()
-        callbacks.logger = _shared_logger()
+        callbacks.logger = shared_logger()
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         callbacks.componentEnvironment = token
@@ -311,23 +274,44 @@ class FMUSlave(Slave):
             array = (_C_TYPES[var_type] * n)(*(int(v) if var_type != "Real" else float(v) for v in values))
         self._call(_SETTERS[var_type], self._component, vrs, n, array)
 
+    def _direct(self, function_name: str, *argtypes) -> Callable[..., int]:
+        """fmpy's ctypes function `function_name`, as a function pointer with exact `argtypes`.
+
+        The per-step calls pass prebuilt ctypes objects of exactly these types, which
+        ctypes accepts without converting (fmpy's ``POINTER`` argument types make it
+        test each array and build a pointer on every call).  The FMUs of pythonfmu run in
+        this interpreter and take the GIL at once: their calls keep it (``PYFUNCTYPE``)
+        instead of releasing it for the call and taking it back inside.
+        """
+        address = ctypes.cast(self._functions[function_name], ctypes.c_void_p).value
+        prototype = ctypes.PYFUNCTYPE if self._hold_gil else ctypes.CFUNCTYPE
+        return prototype(ctypes.c_int, *argtypes)(address)
+
+    def _raise_left_exception(self, function_name: str, exc: Exception) -> None:
+        """A call that keeps the GIL raises what the FMU's code left set: a failure (error)."""
+        self._fail(function_name, 3, f"the call left a Python exception set: {type(exc).__name__}: {exc}")
+
     def _accessor(self, table, var_type, value_references, array) -> Callable[[], None]:
         if array.dtype != value_dtype(var_type) or not array.flags.c_contiguous:
             raise TypeError(f"{var_type} values need a contiguous {value_dtype(var_type)} array")
         function_name = table[var_type]
-        function = self._functions[function_name]
         n = len(value_references)
         vrs = (ctypes.c_uint * n)(*value_references)
-        pointer = array.ctypes.data_as(ctypes.POINTER(_C_TYPES[var_type]))
-        component = self._component
-        fail = self._fail
+        function = self._direct(function_name, ctypes.c_void_p, type(vrs), ctypes.c_size_t, ctypes.c_void_p)
+        # the arguments, built once: the array's buffer is only valid while the array lives
+        arguments = (ctypes.c_void_p(self._component), vrs, ctypes.c_size_t(n),
+                     ctypes.c_void_p(array.ctypes.data))
+        fail, left = self._fail, self._raise_left_exception
 
         def call() -> None:
-            status = function(component, vrs, n, pointer)
+            try:
+                status = function(*arguments)
+            except Exception as exc:  # only with the GIL kept: never a status
+                left(function_name, exc)
             if status > 1:
                 fail(function_name, status)
 
-        call.keep_alive = (array, vrs)  # the pointer is only valid while the array lives
+        call.keep_alive = (array, vrs)
         return call
 
     def make_getter(self, var_type, value_references, out):
@@ -338,12 +322,17 @@ class FMUSlave(Slave):
 
     def make_stepper(self) -> Callable[[float, float], None]:
         """A function ``(t, h) -> None`` that calls fmi2DoStep, bound once for speed."""
-        function = self._functions["fmi2DoStep"]
-        component = self._component
+        function = self._direct("fmi2DoStep", ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                                ctypes.c_int)
+        component, new_step = ctypes.c_void_p(self._component), ctypes.c_int(1)
+        left = self._raise_left_exception
 
         def do_step(current_time: float, step_size: float) -> None:
             self.time = current_time  # a later get/set failure reports this step's time
-            status = function(component, current_time, step_size, 1)
+            try:
+                status = function(component, current_time, step_size, new_step)
+            except Exception as exc:  # only with the GIL kept: never a status
+                left("fmi2DoStep", exc)
             if status > 1:
                 self._step_refused(status, current_time, step_size)
 
