@@ -241,16 +241,18 @@ class RNFCController(ProjectSlave):
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
         # set_real checked the inputs when they were set; the reference inputs count
-        # only when they are used
-        problem = self._nonfinite_input_problem(
-            _INPUT_NAMES if self._v_external_reference else _STATE_INPUT_NAMES, current_time)
-        if problem is not None:
-            self.log(problem, Fmi2Status.discard)
-            return False
+        # only when they are used (the set is empty in a normal run: one test per step)
+        if self._nonfinite_inputs:
+            problem = self._nonfinite_input_problem(
+                _INPUT_NAMES if self._v_external_reference else _STATE_INPUT_NAMES, current_time)
+            if problem is not None:
+                self.log(problem, Fmi2Status.discard)
+                return False
         controller = self._controller
+        reference = self._external_reference() if self._v_external_reference else None
         try:
-            sample = controller.advance(current_time, step_size, self._state_input(),
-                                        reference=self._external_reference())
+            sample = controller.advance(current_time, step_size,
+                                        [self._v_q1, self._v_dq1, self._v_q2, self._v_dq2], reference=reference)
         except (ValueError, FloatingPointError, ZeroDivisionError) as exc:
             # refused sample (bad h, non-finite control): the controller kept its state
             return self._discard_step(current_time, step_size, exc)

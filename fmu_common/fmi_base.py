@@ -108,6 +108,8 @@ def _fmi_boundary(function: str):
     a segmentation fault after 3-5 failed exitInitializationMode calls). Taking one extra
     reference to each right before the exception leaves balances that exactly; it is
     tied to pythonfmu 0.7.0, which the build pins and `_check_bundle` verifies.
+    The per-step methods (``do_step``, ``get_real``, ``set_real``) do the same inline,
+    through `ProjectSlave._boundary_failure`, which saves a call per FMI call.
     """
     def decorate(method):
         @functools.wraps(method)
@@ -117,11 +119,7 @@ def _fmi_boundary(function: str):
             except BaseException as exc:
                 # BaseException too: a KeyboardInterrupt raised inside the FMU's code (the
                 # host's Ctrl-C) reaches the C wrapper like any other exception
-                if not isinstance(exc, FMUCallFailed):
-                    self._log_exception(function, exc, Fmi2Status.error)
-                for referenced in (type(self), self, self.log_queue):
-                    _py_incref(referenced)
-                raise FMUCallFailed(f"{function} failed: {exc}") from None
+                self._boundary_failure(function, exc)
         return wrapper
     return decorate
 
@@ -263,6 +261,8 @@ class ProjectSlave(Fmi2Slave):
         # value reference -> position in self._outputs, and -> name for the inputs
         self._output_index: dict[int, int] = {}
         self._input_names: dict[int, str] = {}
+        # value reference -> attribute of each Real input (set_real's per-step path)
+        self._input_attributes: dict[int, str] = {}
         # inputs that hold a non-finite value: kept up to date by set_real, which checks
         # only the values just set, so that a doStep needs no check of its own
         self._nonfinite_inputs: set[str] = set()
@@ -360,7 +360,10 @@ class ProjectSlave(Fmi2Slave):
             self._declare_attribute(spec, _CONVERTERS[spec.kind])
         for spec in inputs:
             setattr(self, "_v_" + spec.name, 0.0)
-            self._input_names[self._declare_attribute(spec, float).value_reference] = spec.name
+            vr = self._declare_attribute(spec, float).value_reference
+            self._input_names[vr] = spec.name
+            if spec.kind == "Real":
+                self._input_attributes[vr] = "_v_" + spec.name
         self._outputs: list | None = None
         for index, spec in enumerate(outputs):
             self._output_index[self._declare(spec, getter=self._output_getter(index),
@@ -438,6 +441,15 @@ class ProjectSlave(Fmi2Slave):
         """Hook: a start value changed before initialisation ended (outputs may depend on it)."""
 
     # ------------------------------------------------------------------ errors
+    def _boundary_failure(self, function: str, exc: BaseException):
+        """`exc` left an FMI callback: log it (unless already logged), balance pythonfmu's
+        reference counts (`_fmi_boundary`) and raise FMUCallFailed (fmi2Fatal)."""
+        if not isinstance(exc, FMUCallFailed):
+            self._log_exception(function, exc, Fmi2Status.error)
+        for referenced in (type(self), self, self.log_queue):
+            _py_incref(referenced)
+        raise FMUCallFailed(f"{function} failed: {exc}") from None
+
     def _raise_logged(self, message: str, status: Fmi2Status = Fmi2Status.error) -> None:
         self.log(message, status)
         raise FMUCallFailed(message)
@@ -503,36 +515,40 @@ class ProjectSlave(Fmi2Slave):
             self._raise_logged(f"fmi2ExitInitializationMode failed: {message}", Fmi2Status.error)
         self._initialized = True
 
-    @_fmi_boundary("fmi2DoStep")
     def do_step(self, current_time: float, step_size: float) -> bool:
         """False (fmi2Discard) for a refused step; the subclass's `_do_step` decides."""
-        if not self._initialized:
-            self._raise_logged("fmi2DoStep called before exitInitializationMode")
-        return self._do_step(float(current_time), float(step_size))
+        try:  # the FMI boundary of `_fmi_boundary`, inline (once per step)
+            if not self._initialized:
+                self._raise_logged("fmi2DoStep called before exitInitializationMode")
+            return self._do_step(float(current_time), float(step_size))
+        except BaseException as exc:
+            self._boundary_failure("fmi2DoStep", exc)
 
     @_fmi_boundary("fmi2Terminate")
     def terminate(self):
         pass
 
-    @_fmi_boundary("fmi2GetReal")
     def get_real(self, vrs):
-        # the per-step path: outputs straight from the list the last step filled;
-        # pythonfmu's own version type-checks every variable on every call
-        outputs = self._outputs
-        if outputs is not None:
-            index = self._output_index
+        try:  # the FMI boundary of `_fmi_boundary`, inline (per step)
+            # the per-step path: outputs straight from the list the last step filled;
+            # pythonfmu's own version type-checks every variable on every call
+            outputs = self._outputs
+            if outputs is not None:
+                index = self._output_index
+                try:
+                    values = [outputs[index[vr]] for vr in vrs]
+                except KeyError:
+                    pass  # not only outputs: the general path below
+                else:
+                    if None not in values:
+                        return values
+            getters = self._real_getters
             try:
-                values = [outputs[index[vr]] for vr in vrs]
+                return [float(getters[vr]()) for vr in vrs]
             except KeyError:
-                pass  # not only outputs: the general path below
-            else:
-                if None not in values:
-                    return values
-        getters = self._real_getters
-        try:
-            return [float(getters[vr]()) for vr in vrs]
-        except KeyError:
-            return super().get_real(vrs)  # raises pythonfmu's TypeError for a non-Real
+                return super().get_real(vrs)  # raises pythonfmu's TypeError for a non-Real
+        except BaseException as exc:
+            self._boundary_failure("fmi2GetReal", exc)
 
     @_fmi_boundary("fmi2GetInteger")
     def get_integer(self, vrs):
@@ -546,18 +562,26 @@ class ProjectSlave(Fmi2Slave):
     def get_string(self, vrs):
         return super().get_string(vrs)
 
-    @_fmi_boundary("fmi2SetReal")
     def set_real(self, vrs, values):
-        setters = self._real_setters
-        try:
-            for vr, value in zip(vrs, values):
-                setters[vr](value)
-        except KeyError:
-            return super().set_real(vrs, values)  # raises pythonfmu's TypeError for a non-Real
-        # the NaN check of the values just set; a finite value may also clear an input
-        if self._nonfinite_inputs or not all(map(math.isfinite, values)):
-            self._track_nonfinite_inputs(vrs, values)
-        return None
+        try:  # the FMI boundary of `_fmi_boundary`, inline (per step)
+            attributes = self._input_attributes
+            try:
+                # the per-step path: inputs only, stored as their attributes (as their setters do)
+                for vr, value in zip(vrs, values):
+                    setattr(self, attributes[vr], float(value))
+            except KeyError:
+                setters = self._real_setters
+                try:
+                    for vr, value in zip(vrs, values):
+                        setters[vr](value)
+                except KeyError:
+                    return super().set_real(vrs, values)  # pythonfmu's TypeError for a non-Real
+            # the NaN check of the values just set; a finite value may also clear an input
+            if self._nonfinite_inputs or not all(map(math.isfinite, values)):
+                self._track_nonfinite_inputs(vrs, values)
+            return None
+        except BaseException as exc:
+            self._boundary_failure("fmi2SetReal", exc)
 
     @_fmi_boundary("fmi2SetInteger")
     def set_integer(self, vrs, values):

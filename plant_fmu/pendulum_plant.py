@@ -184,10 +184,11 @@ class PendulumPlant(ProjectSlave):
     def _do_step(self, current_time: float, step_size: float) -> bool:
         self._time = current_time
         # set_real checked the inputs when they were set
-        problem = self._nonfinite_input_problem(_INPUT_NAMES, current_time)
-        if problem is not None:
-            self.log(problem, Fmi2Status.discard)
-            return False
+        if self._nonfinite_inputs:  # empty in a normal run: one test per step
+            problem = self._nonfinite_input_problem(_INPUT_NAMES, current_time)
+            if problem is not None:
+                self.log(problem, Fmi2Status.discard)
+                return False
         stepper = self._stepper
         try:
             x = stepper.advance(self._v_u1, self._v_u2, step_size, current_time)
