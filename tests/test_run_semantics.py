@@ -139,3 +139,23 @@ def test_a_refused_step_of_our_fmus_stays_a_failure(built_fmus):
     assert not result.completed and result.stopped_early is None
     assert isinstance(result.error, FMICallError) and result.error.status == "discard"
     assert result.error.instance == "plant" and "diverged" in str(result.error)
+
+
+def test_per_step_calls_keep_the_gil_only_for_fmus_of_pythonfmu(stair, loop_fmus, tmp_path):
+    # a pythonfmu FMU runs in this interpreter and takes the GIL at once: its calls keep it;
+    # a C FMU's calls release it, so that other threads run while it steps
+    import ctypes
+
+    from cosim.master.execution import Execution
+
+    pythonapi = ctypes._FUNCFLAG_PYTHONAPI
+    for system, name, keeps in ((cosim.load_system(stair_config(tmp_path, stair)), "stair", False),
+                                (loop(loop_fmus, gain_multiple=1), "lag", True)):
+        with Execution(system) as execution:
+            slave = execution.slaves[name]
+            step = slave._direct("fmi2DoStep", ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                                 ctypes.c_int)
+            assert bool(type(step)._flags_ & pythonapi) is keeps, name
+            execution.initialize()
+            execution.run()
+            assert execution.finished

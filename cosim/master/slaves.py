@@ -4,9 +4,9 @@ Two implementations share the interface:
 
 * :class:`FMUSlave` runs an extracted FMI 2.0 co-simulation FMU through fmpy's
   :class:`~fmpy.fmi2.FMU2Slave`.  The per-step calls (``fmi2GetReal``,
-  ``fmi2SetReal``, ``fmi2DoStep``) go straight to the ctypes functions with
-  value-reference and value arrays built once, because ``FMU2Slave.getReal``
-  builds two ctypes arrays on every call.
+  ``fmi2SetReal``, ``fmi2DoStep``) go straight to the library's functions, with
+  every argument built once (``FMU2Slave.getReal`` builds two ctypes arrays on
+  every call); see :meth:`FMUSlave._direct`.
 * :class:`InProcessSlave` runs a pythonfmu ``Fmi2Slave`` object in this process,
   without building an FMU: for tests of the master and for monolithic references.
 
