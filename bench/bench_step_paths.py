@@ -130,32 +130,44 @@ def _stub_models(rnfc_module, pendulum_module) -> None:
         stepper_class.step = step
 
 
-def _cosim(fmu_dir: Path, *, stubbed: bool) -> float:
+def _stub_bundles(fmu_dir: Path) -> None:
+    """Stub the model calls inside the bundles of the FMUs in `fmu_dir` (before they load)."""
+    import importlib
+    import zipfile
+
+    packages = {}
+    for model in ("PendulumPlant", "RNFCController"):
+        unzipped = Path(tempfile.mkdtemp(prefix=f"bench-{model}-"))
+        with zipfile.ZipFile(fmu_dir / f"{model}.fmu") as archive:
+            archive.extractall(unzipped)
+        resources = unzipped / "resources"
+        sys.path.insert(0, str(resources))
+        packages[model] = json.loads((resources / "build-info.json").read_text())["package"]
+    # the FMUs import these very modules (one sys.modules per process): patch them first
+    plant_package, controller_package = packages["PendulumPlant"], packages["RNFCController"]
+    _stub_models(importlib.import_module(f"{plant_package}.rnfc"),
+                 importlib.import_module(f"{plant_package}.pendulum"))
+    _stub_models(importlib.import_module(f"{controller_package}.rnfc"),
+                 importlib.import_module(f"{controller_package}.pendulum"))
+
+
+def _cosim_system(fmu_dir: Path):
+    """experiments/paper.toml over 2 s with the FMUs of `fmu_dir`."""
     import cosim
 
     root = Path(cosim.__file__).resolve().parent.parent
-    if stubbed:
-        import importlib
-        import zipfile
-
-        packages = {}
-        for model in ("PendulumPlant", "RNFCController"):
-            unzipped = Path(tempfile.mkdtemp(prefix=f"bench-{model}-"))
-            with zipfile.ZipFile(fmu_dir / f"{model}.fmu") as archive:
-                archive.extractall(unzipped)
-            resources = unzipped / "resources"
-            sys.path.insert(0, str(resources))
-            packages[model] = json.loads((resources / "build-info.json").read_text())["package"]
-        # the FMUs import these very modules (one sys.modules per process): patch them first
-        plant_package, controller_package = packages["PendulumPlant"], packages["RNFCController"]
-        _stub_models(importlib.import_module(f"{plant_package}.rnfc"),
-                     importlib.import_module(f"{plant_package}.pendulum"))
-        _stub_models(importlib.import_module(f"{controller_package}.rnfc"),
-                     importlib.import_module(f"{controller_package}.pendulum"))
     system = cosim.load_system(root / "experiments" / "paper.toml",
                                fmu_paths={"plant": fmu_dir / "PendulumPlant.fmu",
                                           "controller": fmu_dir / "RNFCController.fmu"})
-    system = system.replace(stop_time=2.0)
+    return system.replace(stop_time=2.0)
+
+
+def _cosim(fmu_dir: Path, *, stubbed: bool) -> float:
+    import cosim
+
+    if stubbed:
+        _stub_bundles(fmu_dir)
+    system = _cosim_system(fmu_dir)
     cosim.simulate(system.replace(stop_time=0.05))  # warm-up: extraction, imports
     best = math.inf
     for _ in range(3):  # a process costs more than a run: the best of 3 runs in each
