@@ -247,10 +247,11 @@ def test_the_per_cycle_native_growth_is_all_in_pythonfmus_instantiate(built_fmus
     inside = [value for stack, value in growth.items() if any("PySlaveInstance::PySlaveInstance" in f for f in stack)]
     outside = {stack: value for stack, value in growth.items()
                if value[0] > 0 and not any("PySlaveInstance::PySlaveInstance" in f for f in stack)}
-    # One-time allocations (dlopen's scope arrays, an extension module's init) are now and then
-    # reported lost in one of the two processes only: up to 128 B either way, seen under load.
-    # A leak per cycle anywhere else would add (many - few) times its size.
-    assert sum(value[0] for value in outside.values()) < 256, outside
+    # One-time allocations (dlopen's scope arrays, an extension module's init: HiGHS's pybind11
+    # tables, a scipy.special ufunc) are now and then reported lost in one of the two processes
+    # only, one block either way (-128 B, -24 B, +256 B seen).  A leak per cycle anywhere else
+    # would add at least one block per cycle: (many - few) blocks.
+    assert sum(value[1] for value in outside.values()) < many - few, outside
     blocks = sum(value[1] for value in inside) / (many - few)
     size = sum(value[0] for value in inside) / (many - few)
     # 2 FMUs x (5 class reprs + 6 UTF-8 byte strings + the resources path): pythonfmu's leak as measured
