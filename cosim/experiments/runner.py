@@ -367,11 +367,11 @@ def _stop_workers(executor: ProcessPoolExecutor) -> None:
         process.join(timeout=10)
 
 
-def _case_outcome(handle, case: Case) -> CaseRun:
+def _case_outcome(future, case: Case) -> CaseRun:
     """The worker's CaseRun; an FMU that refused the case's parameters (ParameterError, a
     bad configuration: exit 2) is raised again as one line that names the case."""
     try:
-        return handle.result()
+        return future.result()
     except BrokenProcessPool as exc:
         raise SimulationError(f"case {case.name}: the worker process running it died ({exc})") from None
     except ParameterError as exc:
