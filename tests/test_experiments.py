@@ -266,6 +266,51 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
     assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)
 
 
+
+@pytest.mark.fmu
+def test_a_step_study_with_no_stable_step_still_draws_its_figure(built_fmus, tmp_path):
+    # rho = 0.04 diverges within 0.1 s at every step of this grid: the figure's log axes then
+    # had no positive value, and the study ended with matplotlib's ValueError and a manifest
+    # that said "running"
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    out = tmp_path / "none-stable"
+    status = _exit_status(["step-study", "--out", str(out), "--fmu-dir", str(fmu_dir), "--rho", "0.04",
+                           "--coupling", "gauss-seidel", "--steps", "2", "4", "--stop-time", "0.08",
+                           "--settle-time", "0.05", "--jobs", "1"])
+    assert status == 0
+    _png_size(out / "step_study.png")
+    _, points = _read_csv(out / "step_study.csv")
+    assert [p["stable"] for p in points] == ["False", "False"]
+    _, limits = _read_csv(out / "limits.csv")
+    assert limits[0]["largest_stable_ms"] == "" and "no stable step on the grid" in limits[0]["note"]
+    assert json.loads((out / "manifest.json").read_text())["status"] == "completed"
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("command, figure, extra", [
+    ("paper", "ise_figure", ["--step-size", "0.005", "--stop-time", "0.1", "--settle-time", "0.05",
+                             "--rho", "0.12", "--no-ablation", "--jobs", "1"]),
+    ("step-study", "step_study_figure", ["--rho", "0.12", "--coupling", "gauss-seidel", "--steps", "5", "10",
+                                         "--stop-time", "0.1", "--settle-time", "0.05", "--no-bisect",
+                                         "--jobs", "1"]),
+])
+def test_a_study_that_dies_of_an_internal_error_leaves_a_failed_manifest(built_fmus, tmp_path, monkeypatch,
+                                                                         capsys, command, figure, extra):
+    from cosim.experiments import figures
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("figure code broke")
+
+    monkeypatch.setattr(figures, figure, broken)
+    out = tmp_path / "dies"
+    fmu_dir = Path(built_fmus["PendulumPlant"]).parent
+    assert _exit_status([command, "--out", str(out), "--fmu-dir", str(fmu_dir), *extra]) == 1
+    assert "figure code broke" in capsys.readouterr().err  # paper says "failed:", step-study "internal error:"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert (manifest["status"], manifest["completed"], manifest["partial"]) == ("failed", False, True)
+    assert manifest["error"] == "RuntimeError: figure code broke"
+    assert manifest["command"][0] == "rnfc-cosim" and manifest["wall_time_s"] > 0
+
 def _refusing_paper_config(tmp_path: Path, fmus: dict) -> Path:
     """experiments/paper.toml with R = 1, which breaks condition (33), R <= 2 rho^2, for every rho."""
     text = (Path(__file__).resolve().parents[1] / "experiments" / "paper.toml").read_text()

@@ -179,9 +179,18 @@ def step_study_figure(rows: Sequence, limits: dict, *, path: Path) -> Path:
     from matplotlib.lines import Line2D
     from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
+    # a log axis with no positive value on it cannot be drawn (matplotlib raises): the step axis
+    # spans the whole grid, stable or not, and when no run is stable the panels say so
+    drawn = any(row.stable and row.joints[j].max_abs_error_after_settle > 0 for row in rows for j in (0, 1))
+    steps_ms = [row.step_size * 1e3 for row in rows] or [1.0]
     for j, ax in zip((1, 2), axes):
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.set_xlim(min(steps_ms) / 1.25, max(steps_ms) * 1.25)
+        if drawn:
+            ax.set_yscale("log")
+        else:
+            ax.set_yticks([])
+            ax.text(0.5, 0.5, "no stable run to draw", transform=ax.transAxes, ha="center", va="center")
         ax.xaxis.set_major_locator(FixedLocator([0.25, 0.5, 1, 2, 4, 8, 16, 32]))
         ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         ax.xaxis.set_minor_formatter(NullFormatter())

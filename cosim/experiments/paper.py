@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import datetime
 import io
-import json
 import logging
 import os
 import time
@@ -35,6 +34,7 @@ from ..master.errors import ParameterError, UsageError
 from ..master.results import atomic_write_bytes
 from ..master.description import SystemDescription
 from ..master.model_info import parse_value
+from .manifest import mark_failed, write_json
 from .metrics import BasisConditioning, JointMetrics, basis_conditioning, joint_metrics
 from .runner import (Case, CaseRun, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus,
                      paper_system, run_cases, whole_multiple)
@@ -294,10 +294,6 @@ def read_trace(path: Path) -> np.ndarray:
     return out
 
 
-def _write_json(path: Path, content: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(content, indent=2, default=str) + "\n").encode("utf-8"))
-
-
 def _settings_dict(settings: PaperSettings) -> dict:
     return {key: (str(value) if isinstance(value, Path) else value) for key, value in asdict(settings).items()}
 
@@ -332,8 +328,6 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     ConfigError
         For a missing or broken system description (nothing is run or written).
     """
-    from . import figures, summary
-
     check_paper_settings(settings)
     config_path = check_paper_config(settings.config)
     started = time.perf_counter()
@@ -352,8 +346,21 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
               "started_at": started_at, "settings": _settings_dict(settings),
               "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
-    _write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
+    write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
+    try:
+        return _cases_and_files(settings, system, cases, out, header, started, command, progress)
+    except ParameterError:
+        raise  # the manifest is gone already: a refused configuration wrote nothing
+    except Exception as exc:
+        mark_failed(manifest_path, header, started, exc)
+        raise
 
+
+def _cases_and_files(settings, system, cases, out, header, started, command, progress) -> PaperResult:
+    """The cases and their files, once the system is valid and the output folder holds a running manifest."""
+    from . import figures, summary
+
+    manifest_path = out / "manifest.json"
     files: dict[str, Path] = {}
     try:
         runs = run_cases(system, cases, jobs=settings.jobs, progress=progress, description="paper")
@@ -366,7 +373,7 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
         for run in interrupt.finished:
             files[f"trace:{run.case.name}"] = _write_case_trace(out, run)
         wall_time = time.perf_counter() - started
-        _write_json(manifest_path, {
+        write_json(manifest_path, {
             **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
             "wall_time_s": wall_time,
             "files": {role: str(path.relative_to(out)) for role, path in files.items()},
@@ -401,7 +408,7 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
     files["summary_md"] = summary.write_summary_md(out / "summary.md", summaries, settings=settings,
                                                    wall_time=wall_time, command=command)
     wall_time = time.perf_counter() - started
-    _write_json(manifest_path, {
+    write_json(manifest_path, {
         **header, "status": "completed" if completed else "partial", "completed": completed,
         "partial": not completed, "interrupted": False, "wall_time_s": wall_time,
         "files": {role: str(path.relative_to(out)) for role, path in files.items()},

@@ -29,7 +29,6 @@ from __future__ import annotations
 import csv
 import datetime
 import io
-import json
 import logging
 import math
 import time
@@ -43,6 +42,7 @@ from .. import __version__
 from ..master.description import ALGORITHMS
 from ..master.errors import ParameterError, UsageError
 from ..master.results import atomic_write_bytes
+from .manifest import mark_failed, write_json
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
 from .runner import (Case, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus, paper_system,
@@ -330,8 +330,6 @@ def _bracket(points: Sequence[StepPoint]) -> tuple[float | None, float | None, s
 def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progress: bool | None = None,
                    command: Sequence[str] | None = None) -> StepStudyResult:
     """Run the grid through the master, bisect the limits, confirm them; write plot and tables."""
-    from . import figures
-
     check_step_study_settings(settings)
     config_path = check_paper_config(settings.config)
     started = time.perf_counter()
@@ -345,7 +343,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
               "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()},
               "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
-    _write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
+    write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
     try:
         return _study(settings, system, out, header, started, command, progress)
     except ParameterError:
@@ -360,13 +358,16 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
         points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size,
                                 role=run.case.group, settings=settings) for run in finished]
         files = {"points_csv": _write_points_csv(out / "step_study.csv", points)}
-        _write_json(out / "manifest.json", {
+        write_json(out / "manifest.json", {
             **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
             "wall_time_s": time.perf_counter() - started,
             "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()}})
         files["manifest"] = out / "manifest.json"
         return StepStudyResult(settings=settings, points=tuple(points), limits={}, files=files,
                                wall_time=time.perf_counter() - started, interrupted=True)
+    except Exception as exc:
+        mark_failed(out / "manifest.json", header, started, exc)
+        raise
 
 
 def _study(settings, system, out, header, started, command, progress) -> StepStudyResult:
@@ -452,7 +453,7 @@ def _study(settings, system, out, header, started, command, progress) -> StepStu
                                   wall_time=wall_time, command=command)
     completed = True  # unstable runs are findings here, not failures
     wall_time = time.perf_counter() - started
-    _write_json(out / "manifest.json", {
+    write_json(out / "manifest.json", {
         **header, "status": "completed", "completed": completed, "partial": False, "interrupted": False,
         "wall_time_s": wall_time,
         "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()},
@@ -581,5 +582,3 @@ def _write_md(path: Path, points, limits, *, settings, order, wall_time, command
     return path
 
 
-def _write_json(path: Path, content: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(content, indent=2, default=str) + "\n").encode("utf-8"))
