@@ -407,3 +407,44 @@ def test_verdicts_come_from_completed_runs_only_and_name_the_failed_run():
     ablation = _summary("adaptation_off_rho_0.04", "ablation", 0.04, completed=True, error=0.001)
     (finding,) = ablation_findings([failed_level, ablation])
     assert finding.endswith(": not evaluated: rho_0.04 failed at t = 0.06 s.")
+
+
+@pytest.mark.fmu
+def test_a_worker_that_dies_is_reported_as_a_failure_naming_its_case(built_fmus):
+    """SIGKILL (the OOM killer, a crashing FMU) ends a worker: one error names the case, nothing hangs."""
+    import multiprocessing
+    import os
+    import signal
+    import threading
+    import time
+
+    from cosim.experiments.runner import Case, run_cases
+    from cosim.master.errors import SimulationError
+    from master_fixtures import paper_system
+
+    system = paper_system(built_fmus).replace(stop_time=20.0)  # far longer than the test waits
+    outcome = {}
+
+    def run():
+        try:
+            outcome["runs"] = run_cases(system, [Case(name="doomed", label="doomed", group="rho")], jobs=1,
+                                        progress=False)
+        except BaseException as exc:  # noqa: BLE001 - reported to the test's thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 120
+    workers = []
+    while not workers and time.monotonic() < deadline:
+        workers = [child for child in multiprocessing.active_children() if child.is_alive()]
+        time.sleep(0.2)
+    assert workers, "no worker process started"
+    time.sleep(2.0)  # into the case's run
+    os.kill(workers[0].pid, signal.SIGKILL)
+    thread.join(timeout=60)
+    assert not thread.is_alive(), "run_cases did not return after its worker died"
+    assert "runs" not in outcome
+    error = outcome["error"]
+    assert isinstance(error, SimulationError), repr(error)
+    assert str(error).startswith("case doomed: the worker process running it died ("), str(error)
