@@ -18,13 +18,10 @@ from pathlib import Path
 
 import pytest
 
+from child_signals import default_signals
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_TOML = ROOT / "experiments" / "paper.toml"
-
-
-def _default_sigint():
-    """preexec_fn: SIGINT back to the default (a shell's background job starts children ignoring it)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _cli(args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -208,7 +205,7 @@ def test_ctrl_c_in_paper(built_fmus, tmp_path, signum):
     process = subprocess.Popen(
         [sys.executable, "-m", "cosim.cli", "-v", "paper", "--out", str(out), "--fmu-dir", str(fmu_dir),
          "--stop-time", "3", "--settle-time", "1", "--jobs", "1"],  # 9 runs, one at a time
-        stderr=subprocess.PIPE, text=True, cwd=tmp_path, preexec_fn=_default_sigint)
+        stderr=subprocess.PIPE, text=True, cwd=tmp_path, preexec_fn=default_signals)
     seen = []
     for line in process.stderr:  # -v: the parent logs each run that comes back
         seen.append(line)

@@ -25,6 +25,7 @@ from cosim.master.results import read_csv
 from cosim.master.loading import system_from_dict
 
 from master_fixtures import build_fmu, import_slave, lag_step
+from child_signals import default_signals
 
 pytestmark = pytest.mark.fmu
 
@@ -276,22 +277,12 @@ def test_keyboard_interrupt_gives_partial_results(fmus, tmp_path):
     assert "interrupted" in run["error"]["message"]
     assert len(read_csv(tmp_path / "out" / "result.csv")) == 11  # t = 0 .. 0.1
 
-
-def _default_sigint():
-    """Give the child the default SIGINT disposition.
-
-    A shell starts background jobs with SIGINT ignored, and Python then installs no
-    KeyboardInterrupt handler: run from such a job, the child would never see the Ctrl-C.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def test_ctrl_c_on_the_command_line(fmus, tmp_path):
     config = write_toml(tmp_path, fmus, stop_time=200.0, step_size=1e-4)  # far too long to finish
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(config), "--out", str(out)],
                                stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                               preexec_fn=_default_sigint)
+                               preexec_fn=default_signals)
     time.sleep(3.0)
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=60)
@@ -324,7 +315,7 @@ def test_ctrl_c_in_a_script_leaves_our_fmus_usable(built_fmus, tmp_path):
     child = subprocess.run([sys.executable, "-c", _INTERRUPT_THEN_RUN_AGAIN, str(config),
                             str(built_fmus["PendulumPlant"]), str(built_fmus["RNFCController"])],
                            capture_output=True, text=True, timeout=120, cwd=tmp_path,
-                           preexec_fn=_default_sigint)
+                           preexec_fn=default_signals)
     assert child.returncode == 0, child.stderr
     report = json.loads(child.stdout.strip().splitlines()[-1])
     assert report["first_interrupted"] is True and report["first_completed"] is False, report

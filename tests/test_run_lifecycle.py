@@ -33,6 +33,7 @@ from cosim.master.output_folder import LOCK_NAME, OutputLock
 from cosim.master.results import read_csv
 
 from master_fixtures import build_fmu
+from child_signals import default_signals
 
 pytestmark = pytest.mark.fmu
 
@@ -112,17 +113,10 @@ def write_config(tmp_path, fmus, **options) -> Path:
     return path
 
 
-def _default_signals():
-    """The child's SIGINT/SIGTERM/SIGHUP take their default disposition (a background job's
-    shell starts children with SIGINT ignored, and Python then installs no handler)."""
-    for number in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(number, signal.SIG_DFL)
-
-
 def start_run(config, out, *extra, env=None):
     return subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(config), "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=config.parent, preexec_fn=_default_signals,
+                            cwd=config.parent, preexec_fn=default_signals,
                             env=None if env is None else {**os.environ, **env})
 
 

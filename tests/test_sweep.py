@@ -19,6 +19,8 @@ from cosim.master.errors import ConfigError
 from cosim.sweep.spec import (METRICS, RandomFactor, draw_random_values, load_sweep_spec,
                               sweep_spec_from_dict)
 
+from child_signals import default_signals
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: short runs: the tests are about the engine, not the controller
@@ -344,17 +346,13 @@ if __name__ == "__main__":  # the workers are spawned: they import this file aga
 """
 
 
-def _default_sigint():
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.mark.fmu
 @pytest.mark.slow
 def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     spec = _spec_file(tmp_path, built_fmus, """\
         [random]
         "plant.m1" = { relative = 0.3 }
-        """, samples=30)
+        """, samples=60)  # 30 runs of 0.4 s took 2.1 s on 2 workers: rows then showed only at the end
     script = tmp_path / "sweep_script.py"
     script.write_text(_INTERRUPTIBLE)
     out, markers = tmp_path / "out", tmp_path / "markers"
@@ -362,13 +360,14 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "sweep", str(spec), "--out", str(out),
                                 "--workers", "2"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                               preexec_fn=_default_sigint, start_new_session=True)
+                               preexec_fn=default_signals, start_new_session=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
         rows = _read_rows(out / "runs.csv")[1] if (out / "runs.csv").exists() else []
         if len(rows) >= 3:
             break
         time.sleep(0.2)
+    assert process.poll() is None, "the sweep ended before it could be interrupted: give it more runs"
     os.killpg(process.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 1, stderr  # the contract of every command: Ctrl-C is exit 1
@@ -379,20 +378,20 @@ def test_resume_after_ctrl_c_runs_only_what_is_missing(built_fmus, tmp_path):
     assert manifest["status"] == "interrupted" and manifest["partial"] is True
     _, first_rows = _read_rows(out / "runs.csv")
     done = {int(row["run"]) for row in first_rows}
-    assert 3 <= len(done) < 30 and all(row["status"] == "completed" for row in first_rows)
+    assert 3 <= len(done) < 60 and all(row["status"] == "completed" for row in first_rows)
 
     # resumed from a script with a hook that notes every run a worker starts (the Record
     # class is defined in the script: cloudpickle sends it by value)
     resumed = subprocess.run([sys.executable, str(script), str(spec), str(out), str(markers), "resume"],
                              capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    assert resumed.stdout.split() == ["completed", str(30 - len(done))]
+    assert resumed.stdout.split() == ["completed", str(60 - len(done))]
     _, rows = _read_rows(out / "runs.csv")
-    assert [int(row["run"]) for row in rows] == list(range(30))
+    assert [int(row["run"]) for row in rows] == list(range(60))
     assert all(row["status"] == "completed" for row in rows)
     # the finished runs were not run again, the missing ones once each; the rows written
     # first are unchanged
-    assert sorted(int(p.name.split("-")[1]) for p in markers.iterdir()) == sorted(set(range(30)) - done)
+    assert sorted(int(p.name.split("-")[1]) for p in markers.iterdir()) == sorted(set(range(60)) - done)
     assert all(p.read_text() == "x" for p in markers.iterdir())
     assert [r for r in rows if int(r["run"]) in done] == first_rows
     assert json.loads((out / "sweep.json").read_text())["status"] == "completed"
@@ -407,17 +406,18 @@ def test_sigterm_and_sighup_stop_a_sweep_as_ctrl_c_does(built_fmus, tmp_path, si
     spec = _spec_file(tmp_path, built_fmus, """\
         [random]
         "plant.m1" = { relative = 0.3 }
-        """, samples=30)
+        """, samples=100)  # 30 runs were over before the signal on a fast machine
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "cosim.cli", "sweep", str(spec), "--out", str(out),
                                 "--workers", "2"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                               start_new_session=True)
+                               preexec_fn=default_signals, start_new_session=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
         if (out / "runs.csv").exists() and len(_read_rows(out / "runs.csv")[1]) >= 2:
             break
         time.sleep(0.2)
+    assert process.poll() is None, "the sweep ended before it could be signalled: give it more runs"
     process.send_signal(signum)
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 1, stderr
