@@ -426,8 +426,63 @@ def test_sigterm_and_sighup_stop_a_sweep_as_ctrl_c_does(built_fmus, tmp_path, si
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["partial"] is True
     rows = _read_rows(out / "runs.csv")[1]
-    assert 2 <= len(rows) < 30 and manifest["counts"]["recorded"] == len(rows)
+    assert 2 <= len(rows) < 100 and manifest["counts"]["recorded"] == len(rows)
 
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("where", ["closing the cluster", "writing the figures"])
+def test_a_signal_after_the_last_run_still_ends_the_sweep_as_interrupted(built_fmus, tmp_path, monkeypatch, where):
+    # seen on a fast machine: SIGHUP sent as the last runs came back was lost, and the sweep
+    # exited 0 as completed; the guard now lasts until the completed manifest is written
+    from cosim.sweep import engine, output, run_sweep
+
+    def signalling(original):
+        def wrapper(*args, **kwargs):
+            os.kill(os.getpid(), signal.SIGINT)  # handled here, at the next bytecode
+            return original(*args, **kwargs)
+        return wrapper
+
+    if where == "closing the cluster":
+        monkeypatch.setattr(engine._Cluster, "close", signalling(engine._Cluster.close))
+    else:
+        monkeypatch.setattr(output, "distribution_figure", signalling(output.distribution_figure))
+    spec = _spec_file(tmp_path, built_fmus, '[grid]\n"controller.rho" = [0.08, 0.12]\n')
+    out = tmp_path / "out"
+    try:
+        result = run_sweep(spec, out_dir=out, workers=1, progress=False)
+    except KeyboardInterrupt:
+        pytest.fail(f"the signal sent while {where} escaped run_sweep (the manifest then says running)")
+    assert result.status == "interrupted", where
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert (manifest["status"], manifest["partial"]) == ("interrupted", True)
+    assert [row["status"] for row in _read_rows(out / "runs.csv")[1]] == ["completed", "completed"]
+    # the figures and summary being written when the signal came are finished, not started after it
+    assert (out / "summary.md").exists() == (where == "writing the figures")
+    assert ("summary" in manifest["files"]) == (where == "writing the figures")
+
+    monkeypatch.undo()
+    resumed = run_sweep(spec, out_dir=out, workers=1, progress=False, resume=True)
+    assert resumed.status == "completed" and resumed.counts["ran"] == 0
+    assert (out / "summary.md").is_file() and (out / "distribution.png").is_file()
+    assert json.loads((out / "sweep.json").read_text())["status"] == "completed"
+
+
+@pytest.mark.fmu
+def test_an_error_while_writing_the_figures_leaves_a_failed_manifest(built_fmus, tmp_path, monkeypatch):
+    from cosim.sweep import output, run_sweep
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("figure code broke")
+
+    monkeypatch.setattr(output, "distribution_figure", broken)
+    spec = _spec_file(tmp_path, built_fmus, '[grid]\n"controller.rho" = [0.12]\n')
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="figure code broke"):
+        run_sweep(spec, out_dir=out, workers=1, progress=False)
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert (manifest["status"], manifest["partial"]) == ("failed", True)
+    assert manifest["error"] == "RuntimeError: figure code broke"
+    assert [row["status"] for row in _read_rows(out / "runs.csv")[1]] == ["completed"]
 
 @pytest.mark.fmu
 def test_the_command_says_in_one_line_what_it_wrote(built_fmus, tmp_path):

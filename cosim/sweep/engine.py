@@ -384,13 +384,15 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
                        fmus=fmus, settle_time=spec.settle_time, metrics=spec.metrics, keep_trace=keep,
                        fault=fault if with_fault else None)
 
-    status = "completed"
+    status, failure = "completed", None
     bar = None
     cluster = None
     worst_traces = []
     ctrl_c = _CtrlC()
-    try:
-        with ctrl_c:  # Ctrl-C sets a flag, looked at between runs and between phases
+    # Ctrl-C (SIGTERM, SIGHUP) sets a flag, looked at between runs and between phases, up to the
+    # last file: outside the guard, a signal raised inside Dask's clean-up was lost (exit 0)
+    with ctrl_c:
+        try:
             if todo:
                 cluster_started = time.perf_counter()
                 cluster = _Cluster(scheduler=scheduler, workers=workers)
@@ -415,42 +417,68 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
             ctrl_c.check()
             if len(rows) == len(points):
                 worst = output.worst_runs(spec, columns, rows)
-                worst_traces = _worst_traces(cluster, worst, task, payloads, out=out, keep_traces=spec.keep_traces,
-                                             scheduler=scheduler, workers=workers, rows=rows,
-                                             status_index=status_index)
+                worst_traces = _worst_traces(cluster, worst, task, payloads, out=out,
+                                             keep_traces=spec.keep_traces, scheduler=scheduler, workers=workers,
+                                             rows=rows, status_index=status_index)
                 ctrl_c.check()
             else:
                 status = "partial"
-    except KeyboardInterrupt:
-        status = "interrupted"
-        _log.info("interrupted: %d of %d runs are written to %s; continue with --resume",
-                  len(rows), len(points), runs_path)
-    finally:
-        if bar is not None:
-            bar.close()
-        if cluster is not None:
-            cluster.close()
-        files["runs"] = output.write_runs_csv(runs_path, columns, rows)
+        except KeyboardInterrupt:
+            status = "interrupted"
+        except Exception as exc:
+            status, failure = "failed", exc  # the manifest says so; the error goes on to the caller
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+            if cluster is not None:
+                cluster.close()
+            files["runs"] = output.write_runs_csv(runs_path, columns, rows)
+            if status == "completed" and ctrl_c.requested:  # the signal came while the cluster closed
+                status = "interrupted"
+            if status == "interrupted":
+                _log.info("interrupted: %d of %d runs are written to %s; continue with --resume",
+                          len(rows), len(points), runs_path)
+            if status != "completed":
+                write_manifest(status, engine, files, _failure_entry(failure))
         if status != "completed":
-            write_manifest(status, engine, files)
-    if status != "completed":
-        return SweepResult(out_dir=out, status=status, counts=_counts(len(points), rows, status_index, ran),
-                           files={**files, "manifest": manifest_path}, wall_time=time.perf_counter() - started)
+            return SweepResult(out_dir=out, status=status, counts=_counts(len(points), rows, status_index, ran),
+                               files={**files, "manifest": manifest_path},
+                               wall_time=time.perf_counter() - started)
 
-    figures: dict[str, Path] = {}
-    figures["distribution"] = output.distribution_figure(spec, columns, rows, path=out / "distribution.png")
-    figures.update(output.scatter_figures(spec, columns, rows, out_dir=out))
-    if worst_traces:
-        figures["worst_case"] = output.worst_case_figure(worst_traces, path=out / "worst_case.png")
-    files.update(figures)
-    files["summary"] = output.write_summary_md(out / "summary.md", spec, columns, rows, stop_time=system.stop_time,
-                                               command=command, figures=figures)
-    files["manifest"] = manifest_path
-    write_manifest("completed", engine, files,
-                   {"worst_runs": [{"group": label, "run": run} for label, run, _, _ in worst_traces]})
+        figures: dict[str, Path] = {}
+        try:
+            figures["distribution"] = output.distribution_figure(spec, columns, rows,
+                                                                 path=out / "distribution.png")
+            figures.update(output.scatter_figures(spec, columns, rows, out_dir=out))
+            if worst_traces:
+                figures["worst_case"] = output.worst_case_figure(worst_traces, path=out / "worst_case.png")
+            files.update(figures)
+            files["summary"] = output.write_summary_md(out / "summary.md", spec, columns, rows,
+                                                       stop_time=system.stop_time, command=command,
+                                                       figures=figures)
+            ctrl_c.check()
+        except KeyboardInterrupt:
+            # every run is recorded; --resume writes the figures and the summary
+            files.update(figures)
+            write_manifest("interrupted", engine, files)
+            return SweepResult(out_dir=out, status="interrupted",
+                               counts=_counts(len(points), rows, status_index, ran),
+                               files={**files, "manifest": manifest_path}, wall_time=time.perf_counter() - started)
+        except Exception as exc:
+            files.update(figures)
+            write_manifest("failed", engine, files, _failure_entry(exc))
+            raise
+        files["manifest"] = manifest_path
+        write_manifest("completed", engine, files,
+                       {"worst_runs": [{"group": label, "run": run} for label, run, _, _ in worst_traces]})
     counts = _counts(len(points), rows, status_index, ran)
     return SweepResult(out_dir=out, status="completed", counts=counts, files=files,
                        wall_time=time.perf_counter() - started)
+
+def _failure_entry(error: BaseException | None) -> dict:
+    """The manifest's ``"error"`` of a sweep that an error stopped (nothing otherwise)."""
+    return {} if error is None else {"error": f"{type(error).__name__}: {error}"}
 
 
 def _fmu_payloads(payloads: dict) -> dict:
