@@ -305,7 +305,7 @@ def test_a_study_that_dies_of_an_internal_error_leaves_a_failed_manifest(built_f
     out = tmp_path / "dies"
     fmu_dir = Path(built_fmus["PendulumPlant"]).parent
     assert _exit_status([command, "--out", str(out), "--fmu-dir", str(fmu_dir), *extra]) == 1
-    assert "figure code broke" in capsys.readouterr().err  # paper says "failed:", step-study "internal error:"
+    assert capsys.readouterr().err == f"rnfc-cosim {command}: failed: figure code broke\n"
     manifest = json.loads((out / "manifest.json").read_text())
     assert (manifest["status"], manifest["completed"], manifest["partial"]) == ("failed", False, True)
     assert manifest["error"] == "RuntimeError: figure code broke"
