@@ -252,10 +252,15 @@ def test_the_per_cycle_native_growth_is_all_in_pythonfmus_instantiate(built_fmus
     # only, one block either way (-128 B, -24 B, +256 B seen).  A leak per cycle anywhere else
     # would add at least one block per cycle: (many - few) blocks.
     assert sum(value[1] for value in outside.values()) < many - few, outside
-    blocks = sum(value[1] for value in inside) / (many - few)
+    blocks = sum(value[1] for value in inside)
     size = sum(value[0] for value in inside) / (many - few)
-    # 2 FMUs x (5 class reprs + 6 UTF-8 byte strings + the resources path): pythonfmu's leak as measured
-    assert blocks == 24 and 1500 < size < 2500, (blocks, size)
+    # 2 FMUs x (5 class reprs + 6 UTF-8 byte strings + the resources path) = 24 blocks per cycle:
+    # pythonfmu's leak as measured.  valgrind calls a block definitely lost only when no word in
+    # memory still looks like a pointer to it, and a stale copy (on a stack, in a freed buffer)
+    # now and then saves one block in one of the two processes (71 of 72 in one of five full
+    # runs).  So one block either way per process; pythonfmu leaking nothing, or more per
+    # cycle, still fails.
+    assert abs(blocks - 24 * (many - few)) <= 2 and 1500 < size < 2500, (blocks, size)
 
 
 def _extract_then_wait(fmu: str) -> str:
