@@ -266,7 +266,6 @@ def test_step_study_brackets_the_stability_limit(built_fmus, tmp_path):
     assert all(p["stable"] == "False" for p in points if float(p["step_size_ms"]) == 20.0)
 
 
-
 @pytest.mark.fmu
 def test_a_step_study_with_no_stable_step_still_draws_its_figure(built_fmus, tmp_path):
     # rho = 0.04 diverges within 0.1 s at every step of this grid: the figure's log axes then
@@ -310,6 +309,7 @@ def test_a_study_that_dies_of_an_internal_error_leaves_a_failed_manifest(built_f
     assert (manifest["status"], manifest["completed"], manifest["partial"]) == ("failed", False, True)
     assert manifest["error"] == "RuntimeError: figure code broke"
     assert manifest["command"][0] == "rnfc-cosim" and manifest["wall_time_s"] > 0
+
 
 def _refusing_paper_config(tmp_path: Path, fmus: dict) -> Path:
     """experiments/paper.toml with R = 1, which breaks condition (33), R <= 2 rho^2, for every rho."""

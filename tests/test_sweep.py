@@ -432,8 +432,8 @@ def test_sigterm_and_sighup_stop_a_sweep_as_ctrl_c_does(built_fmus, tmp_path, si
 @pytest.mark.fmu
 @pytest.mark.parametrize("where", ["closing the cluster", "writing the figures"])
 def test_a_signal_after_the_last_run_still_ends_the_sweep_as_interrupted(built_fmus, tmp_path, monkeypatch, where):
-    # seen on a fast machine: SIGHUP sent as the last runs came back was lost, and the sweep
-    # exited 0 as completed; the guard now lasts until the completed manifest is written
+    # the guard used to end before the cluster's close and the figures: a signal there escaped
+    # run_sweep as a KeyboardInterrupt and left sweep.json saying "running"
     from cosim.sweep import engine, output, run_sweep
 
     def signalling(original):
@@ -483,6 +483,7 @@ def test_an_error_while_writing_the_figures_leaves_a_failed_manifest(built_fmus,
     assert (manifest["status"], manifest["partial"]) == ("failed", True)
     assert manifest["error"] == "RuntimeError: figure code broke"
     assert [row["status"] for row in _read_rows(out / "runs.csv")[1]] == ["completed"]
+
 
 @pytest.mark.fmu
 def test_the_command_says_in_one_line_what_it_wrote(built_fmus, tmp_path):

@@ -6,5 +6,6 @@
 * :mod:`cosim.experiments.paper` -- ``rnfc-cosim paper``: the rho cases and the ablation;
 * :mod:`cosim.experiments.step_study` -- ``rnfc-cosim step-study``;
 * :mod:`cosim.experiments.figures` -- the PNG figures (matplotlib, Agg);
+* :mod:`cosim.experiments.manifest` -- a study's manifest marked failed when an error stops it;
 * :mod:`cosim.experiments.summary` -- summary.md / summary.csv and the claims of section 6.
 """

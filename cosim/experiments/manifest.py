@@ -1,18 +1,17 @@
-"""The experiments' manifest.json: written atomically, and never left "running" by a study that died."""
+"""The studies' manifests: never left saying "running" by a study that an error stopped."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 import time
 from pathlib import Path
 
-from ..master.results import atomic_write_bytes
+from ..master.results import write_manifest
 
 
-def write_json(path: Path, content: dict) -> None:
-    """Write ``content`` as indented JSON, atomically (a reader sees the old file or the new one)."""
-    atomic_write_bytes(path, (json.dumps(content, indent=2, default=str) + "\n").encode("utf-8"))
+def failure_entry(error: BaseException | None) -> dict:
+    """The manifest's ``"error"`` entry for a study that `error` stopped (empty for None)."""
+    return {} if error is None else {"error": f"{type(error).__name__}: {error}"}
 
 
 def mark_failed(path: Path, header: dict, started: float, error: BaseException) -> None:
@@ -25,6 +24,6 @@ def mark_failed(path: Path, header: dict, started: float, error: BaseException) 
     ignored, so that the caller re-raises the original error.
     """
     with contextlib.suppress(OSError):
-        write_json(path, {**header, "status": "failed", "completed": False, "partial": True,
-                          "interrupted": False, "wall_time_s": time.perf_counter() - started,
-                          "error": f"{type(error).__name__}: {error}"})
+        write_manifest(path, {**header, "status": "failed", "completed": False, "partial": True,
+                              "interrupted": False, "wall_time_s": time.perf_counter() - started,
+                              **failure_entry(error)})

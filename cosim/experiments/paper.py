@@ -31,10 +31,10 @@ import numpy as np
 
 from .. import __version__
 from ..master.errors import ParameterError, UsageError
-from ..master.results import atomic_write_bytes
+from ..master.results import atomic_write_bytes, write_manifest
 from ..master.description import SystemDescription
 from ..master.model_info import parse_value
-from .manifest import mark_failed, write_json
+from .manifest import mark_failed
 from .metrics import BasisConditioning, JointMetrics, basis_conditioning, joint_metrics
 from .runner import (Case, CaseRun, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus,
                      paper_system, run_cases, whole_multiple)
@@ -346,7 +346,7 @@ def run_paper(settings: PaperSettings = PaperSettings(), *, progress: bool | Non
               "started_at": started_at, "settings": _settings_dict(settings),
               "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
-    write_json(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
+    write_manifest(manifest_path, {**header, "status": "running", "completed": False, "partial": True})
     try:
         return _cases_and_files(settings, system, cases, out, header, started, command, progress)
     except ParameterError:
@@ -373,7 +373,7 @@ def _cases_and_files(settings, system, cases, out, header, started, command, pro
         for run in interrupt.finished:
             files[f"trace:{run.case.name}"] = _write_case_trace(out, run)
         wall_time = time.perf_counter() - started
-        write_json(manifest_path, {
+        write_manifest(manifest_path, {
             **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
             "wall_time_s": wall_time,
             "files": {role: str(path.relative_to(out)) for role, path in files.items()},
@@ -408,7 +408,7 @@ def _cases_and_files(settings, system, cases, out, header, started, command, pro
     files["summary_md"] = summary.write_summary_md(out / "summary.md", summaries, settings=settings,
                                                    wall_time=wall_time, command=command)
     wall_time = time.perf_counter() - started
-    write_json(manifest_path, {
+    write_manifest(manifest_path, {
         **header, "status": "completed" if completed else "partial", "completed": completed,
         "partial": not completed, "interrupted": False, "wall_time_s": wall_time,
         "files": {role: str(path.relative_to(out)) for role, path in files.items()},

@@ -41,8 +41,8 @@ import numpy as np
 from .. import __version__
 from ..master.description import ALGORITHMS
 from ..master.errors import ParameterError, UsageError
-from ..master.results import atomic_write_bytes
-from .manifest import mark_failed, write_json
+from ..master.results import atomic_write_bytes, write_manifest
+from .manifest import mark_failed
 from .metrics import JointMetrics, joint_metrics
 from .paper import _default_jobs
 from .runner import (Case, CasesInterrupted, SettingsProblems, check_paper_config, ensure_fmus, paper_system,
@@ -343,7 +343,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
               "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()},
               "config": str(Path(config_path).resolve()),
               "fmus": {name: str(path) for name, path in fmu_paths.items()}}
-    write_json(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
+    write_manifest(out / "manifest.json", {**header, "status": "running", "completed": False, "partial": True})
     try:
         return _study(settings, system, out, header, started, command, progress)
     except ParameterError:
@@ -358,7 +358,7 @@ def run_step_study(settings: StepStudySettings = StepStudySettings(), *, progres
         points = [_master_point(run, rho=run.case.parameter("controller.rho"), step=run.case.step_size,
                                 role=run.case.group, settings=settings) for run in finished]
         files = {"points_csv": _write_points_csv(out / "step_study.csv", points)}
-        write_json(out / "manifest.json", {
+        write_manifest(out / "manifest.json", {
             **header, "status": "interrupted", "completed": False, "partial": True, "interrupted": True,
             "wall_time_s": time.perf_counter() - started,
             "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()}})
@@ -453,7 +453,7 @@ def _study(settings, system, out, header, started, command, progress) -> StepStu
                                   wall_time=wall_time, command=command)
     completed = True  # unstable runs are findings here, not failures
     wall_time = time.perf_counter() - started
-    write_json(out / "manifest.json", {
+    write_manifest(out / "manifest.json", {
         **header, "status": "completed", "completed": completed, "partial": False, "interrupted": False,
         "wall_time_s": wall_time,
         "files": {role: str(Path(path).relative_to(out)) for role, path in files.items()},

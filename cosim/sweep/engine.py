@@ -30,11 +30,12 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from .. import __version__
+from ..experiments.manifest import failure_entry
 from ..master.description import SystemDescription
 from ..master.errors import ConfigError, UsageError
 from ..master.interrupts import is_default_handler
 from ..master.loading import load_system
-from ..master.results import atomic_write_bytes
+from ..master.results import write_manifest as _write_json  # run.json's atomic JSON writer
 from . import output
 from .spec import SweepSpec, load_sweep_spec
 from .worker import (STATUS_COMPLETED, STATUS_ERROR, STATUS_FAILED, STATUS_INTERRUPTED, STATUS_WORKER_DIED,
@@ -156,12 +157,6 @@ def _versions() -> dict:
         except metadata.PackageNotFoundError:
             versions[package] = None
     return versions
-
-
-def _write_json(path: Path, content: dict) -> None:
-    import json
-
-    atomic_write_bytes(path, (json.dumps(content, indent=2, default=str) + "\n").encode("utf-8"))
 
 
 def _read_json(path: Path) -> dict:
@@ -390,7 +385,8 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
     worst_traces = []
     ctrl_c = _CtrlC()
     # Ctrl-C (SIGTERM, SIGHUP) sets a flag, looked at between runs and between phases, up to the
-    # last file: outside the guard, a signal raised inside Dask's clean-up was lost (exit 0)
+    # last file: a signal while the cluster closed or the figures were drawn used to escape as a
+    # KeyboardInterrupt, leaving sweep.json "running"
     with ctrl_c:
         try:
             if todo:
@@ -440,7 +436,7 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
                 _log.info("interrupted: %d of %d runs are written to %s; continue with --resume",
                           len(rows), len(points), runs_path)
             if status != "completed":
-                write_manifest(status, engine, files, _failure_entry(failure))
+                write_manifest(status, engine, files, failure_entry(failure))
         if status != "completed":
             return SweepResult(out_dir=out, status=status, counts=_counts(len(points), rows, status_index, ran),
                                files={**files, "manifest": manifest_path},
@@ -467,7 +463,7 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
                                files={**files, "manifest": manifest_path}, wall_time=time.perf_counter() - started)
         except Exception as exc:
             files.update(figures)
-            write_manifest("failed", engine, files, _failure_entry(exc))
+            write_manifest("failed", engine, files, failure_entry(exc))
             raise
         files["manifest"] = manifest_path
         write_manifest("completed", engine, files,
@@ -475,10 +471,6 @@ def run_sweep(spec: SweepSpec | str | Path, *, out_dir: str | Path, scheduler: s
     counts = _counts(len(points), rows, status_index, ran)
     return SweepResult(out_dir=out, status="completed", counts=counts, files=files,
                        wall_time=time.perf_counter() - started)
-
-def _failure_entry(error: BaseException | None) -> dict:
-    """The manifest's ``"error"`` of a sweep that an error stopped (nothing otherwise)."""
-    return {} if error is None else {"error": f"{type(error).__name__}: {error}"}
 
 
 def _fmu_payloads(payloads: dict) -> dict:
