@@ -84,6 +84,8 @@ class ProjectSlave(Fmi2Slave):
     def __init__(self, **kwargs):
         Fmi2Slave.__init__(self, **kwargs)
         self._init_core()
+        #: what `_launcher_do_step`'s step raised, for the next `do_step` to raise
+        self._step_failure: BaseException | None = None
         self._offer_self_to_launcher()
 
     def _wrapper_identity(self) -> tuple[str, str, str]:
@@ -121,11 +123,31 @@ class ProjectSlave(Fmi2Slave):
     def do_step(self, current_time: float, step_size: float) -> bool:
         """False (fmi2Discard) for a refused step; the subclass's `_do_step` decides."""
         try:  # the FMI boundary of `_fmi_boundary`, inline (once per step)
+            failure = self._step_failure
+            if failure is not None:  # the launcher's step failed: pythonfmu reports it (`_launcher_do_step`)
+                self._step_failure = None
+                raise failure
             if not self._initialized:
                 self._raise_logged("fmi2DoStep called before exitInitializationMode")
             return self._do_step(float(current_time), float(step_size))
         except BaseException as exc:
             self._boundary_failure("fmi2DoStep", exc)
+
+    def _launcher_do_step(self, current_time: float, step_size: float) -> bool | None:
+        """The step, called by the launcher's fmi2DoStep in a Python host (launcher.c, step_in_process).
+
+        `do_step`'s body: True or False as it returns them. When the body raises, the exception is
+        kept and None returned; the launcher then calls pythonfmu's fmi2DoStep, whose `do_step`
+        raises it, so that the failure takes pythonfmu's own path (its fmi2Fatal and message, and
+        the release of its references that `_boundary_failure` balances).
+        """
+        try:
+            if not self._initialized:
+                self._raise_logged("fmi2DoStep called before exitInitializationMode")
+            return self._do_step(float(current_time), float(step_size))
+        except BaseException as exc:
+            self._step_failure = exc
+            return None
 
     @_fmi_boundary("fmi2Terminate")
     def terminate(self):

@@ -101,7 +101,7 @@ _py_incref.restype = None
 BOUNDARY_KEY = "rnfc_launcher_boundary"
 BOUNDARY_OFFER = 1
 BOUNDARY_MAGIC = 0x524E4642
-BOUNDARY_VERSION = 1
+BOUNDARY_VERSION = 2
 #: RNFC_VR_*: what the launcher may do with each value reference
 VR_NONE, VR_REAL_INPUT, VR_REAL_OUTPUT, VR_REAL_OTHER = range(4)
 

@@ -238,6 +238,7 @@ typedef struct Instance {
     void **input_attribute;  /* per value reference: the slave's attribute of a Real input (str) */
     double *pending_ordered; /* pending_value[pending_list[i]], in the order they were first set */
     double last_successful_time;
+    int stepped_here; /* MODE_FORWARD: step_in_process took a step: the status inquiries are answered here */
     Buffer out, in;
     unsigned char ahead[4096]; /* bytes received, not yet consumed: ahead[ahead_start, ahead_end) */
     size_t ahead_start, ahead_end;
@@ -1138,10 +1139,11 @@ done:
 
 /*
  * FMI 2.0 build, MODE_FORWARD (protocol.h): the launcher keeps the Real inputs the host sets
- * (buffer_inputs, as the worker path does) and serves fmi2GetReal of outputs from the slave's own
- * list of outputs, so a set/step/get loop costs one call into Python per step, pythonfmu's
- * fmi2DoStep. Both are done in C, through the host's Python C API, by the rules of the slave's own
- * per-step paths (fmu_common/slave_core.py, `_get_reals` and `_set_reals`):
+ * (buffer_inputs, as the worker path does), serves fmi2GetReal of outputs from the slave's own
+ * list of outputs, and takes the step itself, so a set/step/get loop costs one call into Python
+ * per step, the slave's `_launcher_do_step`. All three are done in C, through the host's Python C
+ * API, by the rules of the slave's own per-step paths (fmu_common/slave_core.py, `_get_reals` and
+ * `_set_reals`; fmu_common/fmi_base.py, `do_step`):
  *
  * - fmi2GetReal of outputs only: `_outputs[slot]` of each, when `_outputs` is a list and none of
  *   them is None (not computed yet): what get_real returns then. Otherwise the call is forwarded.
@@ -1149,6 +1151,15 @@ done:
  *   stores them, when all are finite and the slave holds no non-finite input (`_nonfinite_inputs`
  *   empty). Otherwise, and before every other forwarded call, they go through pythonfmu's
  *   fmi2SetReal, in the order the host first set them.
+ * - fmi2DoStep (step_in_process): `_launcher_do_step(t, h)` runs `do_step`'s body; True is fmi2OK,
+ *   False fmi2Discard (fmi2Terminated true from then on, the last successful time the step's start,
+ *   as pythonfmu's wrapper answers and the worker path emulates), and the messages the step queued
+ *   reach the host before the call returns, through pythonfmu's own delivery (a get of no
+ *   variables, which ends, as each of its calls, by emptying the slave's log queue). None means
+ *   the body raised: the slave keeps the exception, and pythonfmu's fmi2DoStep, called next, gets
+ *   it from `do_step`, so a failure is reported by pythonfmu's own rules (fmi2Fatal, its message,
+ *   its release of the slave's objects). This skips pythonfmu's per-step wrapper (the method looked
+ *   up by a C string, the argument tuple, the empty log queue's polling): about 1 us per step.
  *
  * The GIL is taken for each of these (PyGILState_Ensure), so any thread may call.
  */
@@ -1177,7 +1188,11 @@ static struct {
     void (*decref)(void *);
     void (*err_clear)(void);
     void *(*err_occurred)(void);
+    void *(*vectorcall_method)(void *, void *const *, size_t, void *); /* PyObject_VectorcallMethod (3.9+) */
+    int (*is_true)(void *);
+    void *none;                                                     /* Py_None */
     void *outputs_name, *nonfinite_name; /* interned "_outputs", "_nonfinite_inputs" */
+    void *step_name, *log_queue_name;    /* interned "_launcher_do_step", "log_queue" */
     int resolved; /* 1: all found; -1: some missing (the boundary is not used) */
 } py;
 
@@ -1208,16 +1223,22 @@ static __attribute__((unused)) int python_api(void) {
         RESOLVE(decref, "Py_DecRef");
         RESOLVE(err_clear, "PyErr_Clear");
         RESOLVE(err_occurred, "PyErr_Occurred");
+        RESOLVE(vectorcall_method, "PyObject_VectorcallMethod");
+        RESOLVE(is_true, "PyObject_IsTrue");
+        RESOLVE(none, "_Py_NoneStruct");
 #undef RESOLVE
         int found = py.is_initialized && py.gil_ensure && py.gil_release && py.thread_dict && py.dict_set &&
                     py.dict_get && py.dict_del && py.long_from_long && py.long_as_long_long && py.call_method &&
                     py.get_attr && py.set_attr && py.intern && py.list_get_item && py.object_size &&
                     py.float_from_double && py.float_as_double && py.unicode_length && py.incref && py.decref &&
-                    py.err_clear && py.err_occurred;
+                    py.err_clear && py.err_occurred && py.vectorcall_method && py.is_true && py.none;
         if (found) {
             py.outputs_name = py.intern("_outputs");
             py.nonfinite_name = py.intern("_nonfinite_inputs");
-            if (py.outputs_name == NULL || py.nonfinite_name == NULL) {
+            py.step_name = py.intern("_launcher_do_step");
+            py.log_queue_name = py.intern("log_queue");
+            if (py.outputs_name == NULL || py.nonfinite_name == NULL || py.step_name == NULL ||
+                py.log_queue_name == NULL) {
                 py.err_clear();
                 found = 0;
             }
@@ -1400,8 +1421,9 @@ static fmi2Status deliver_inputs(Instance *instance) {
     return status;
 }
 
-/* MODE_FORWARD, before doStep: the buffered inputs as set_real's per-step path stores them; 0 where
-   that path does not apply (a non-finite value, one held already, a failure): deliver_inputs then */
+/* MODE_FORWARD, before doStep, with the GIL held: the buffered inputs as set_real's per-step path
+   stores them; 0 where that path does not apply (a non-finite value, one held already, a failure):
+   deliver_inputs then */
 static int inputs_to_slave(Instance *instance) {
     uint32_t n = instance->pending_count;
     if (n == 0) return 1;
@@ -1409,7 +1431,6 @@ static int inputs_to_slave(Instance *instance) {
         double v = instance->pending_value[instance->pending_list[i]];
         if (!isfinite(v)) return 0; /* set_real's tracking of non-finite inputs applies */
     }
-    int gil = py.gil_ensure();
     int ok = 0;
     void *held = py.get_attr(instance->slave, py.nonfinite_name);
     if (held != NULL) {
@@ -1423,9 +1444,59 @@ static int inputs_to_slave(Instance *instance) {
         if (value != NULL) py.decref(value);
     }
     if (py.err_occurred() != NULL) py.err_clear();
-    py.gil_release(gil);
     if (ok) inputs_delivered(instance);
     return ok; /* after a partial failure deliver_inputs sets them all again, in order */
+}
+
+/* MODE_FORWARD with the boundary: fmi2DoStep (see "the in-process boundary" above) */
+static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fmi2Real t, fmi2Real h,
+                                                          fmi2Boolean no_set_prior) {
+    int gil = py.gil_ensure();
+    if (!inputs_to_slave(instance)) {
+        fmi2Status delivered = deliver_inputs(instance); /* pythonfmu's fmi2SetReal takes the GIL again */
+        if (delivered > fmi2Warning) {
+            py.gil_release(gil);
+            return delivered;
+        }
+    }
+    /* 1: stepped; 0: refused (a discard); -1: the step failed (the slave keeps why); -2: no call */
+    int outcome = -2, queued = 0;
+    void *time = py.float_from_double(t);
+    void *size = time != NULL ? py.float_from_double(h) : NULL;
+    if (size != NULL) {
+        void *arguments[3] = {instance->slave, time, size};
+        void *result = py.vectorcall_method(py.step_name, arguments, 3, NULL);
+        if (result != NULL) {
+            outcome = result == py.none ? -1 : py.is_true(result) != 0; /* as pythonfmu: an error is true */
+            py.decref(result);
+        }
+    }
+    if (time != NULL) py.decref(time);
+    if (size != NULL) py.decref(size);
+    if (outcome >= 0) {
+        void *queue = py.get_attr(instance->slave, py.log_queue_name);
+        if (queue != NULL) {
+            queued = py.object_size(queue) > 0;
+            py.decref(queue);
+        }
+    }
+    if (py.err_occurred() != NULL) py.err_clear();
+    py.gil_release(gil);
+    if (outcome < 0) /* -2: the call itself failed before the step (no memory for two floats) */
+        return inner.fmi2DoStep(instance->inner, t, h, no_set_prior);
+    if (queued) {
+        fmi2ValueReference no_reference[1] = {0};
+        fmi2Real no_value[1] = {0.0};
+        (void)inner.fmi2GetReal(instance->inner, no_reference, 0, no_value);
+    }
+    instance->stepped_here = 1;
+    if (outcome == 0) {
+        instance->terminated = 1;
+        instance->last_successful_time = t;
+        return fmi2Discard;
+    }
+    instance->last_successful_time = t + h;
+    return fmi2OK;
 }
 
 /* MODE_FORWARD: before a call forwarded to pythonfmu */
@@ -1843,12 +1914,8 @@ API2 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, 
         if (boundary == NULL)
             return inner.fmi2DoStep(instance->inner, currentCommunicationPoint, communicationStepSize,
                                     noSetFMUStatePriorToCurrentPoint);
-        if (!inputs_to_slave(instance)) {
-            fmi2Status delivered = deliver_inputs(instance);
-            if (delivered > fmi2Warning) return delivered;
-        }
-        return inner.fmi2DoStep(instance->inner, currentCommunicationPoint, communicationStepSize,
-                                noSetFMUStatePriorToCurrentPoint);
+        return step_in_process(instance, currentCommunicationPoint, communicationStepSize,
+                               noSetFMUStatePriorToCurrentPoint);
     }
     /* ask for the outputs the host read since the previous step (or before it, if it read none) */
     if (instance->asked_count > 0) {
@@ -2114,7 +2181,16 @@ API2 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Statu
     return fmi2Discard;
 }
 
+/* in process, once the launcher has stepped (step_in_process), it answers the two inquiries it
+   provides, as in the worker path, and forwards the others (pythonfmu's answers, as before; before
+   a step, pythonfmu's last successful time is NaN) */
+#define STEPPED_HERE(instance) ((instance)->mode == MODE_FORWARD && (instance)->stepped_here)
+
 API2 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    if (as_instance(c) != NULL && STEPPED_HERE(as_instance(c)) && s == fmi2LastSuccessfulTime && value != NULL) {
+        *value = as_instance(c)->last_successful_time;
+        return fmi2OK;
+    }
     FORWARD_IF_IN_PROCESS(fmi2GetRealStatus)(instance->inner, s, value);
     if (s != fmi2LastSuccessfulTime || value == NULL) {
         logf_(instance, fmi2Discard, "fmi2GetRealStatus: only fmi2LastSuccessfulTime is provided");
@@ -2131,6 +2207,10 @@ API2 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fm
 }
 
 API2 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    if (as_instance(c) != NULL && STEPPED_HERE(as_instance(c)) && s == fmi2Terminated && value != NULL) {
+        *value = as_instance(c)->terminated ? fmi2True : fmi2False;
+        return fmi2OK;
+    }
     FORWARD_IF_IN_PROCESS(fmi2GetBooleanStatus)(instance->inner, s, value);
     if (s != fmi2Terminated || value == NULL) {
         logf_(instance, fmi2Discard, "fmi2GetBooleanStatus: only fmi2Terminated is provided");

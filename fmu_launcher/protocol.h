@@ -70,12 +70,17 @@ enum rnfc_vr_kind {
  * slave._launcher_input_attribute(vr) -> str for each Real input. A slave without these methods
  * (a plain pythonfmu slave) never sees the offer: it takes the plain forwarded path.
  *
+ * Version 2: the attached slave also has _launcher_do_step(t, h) -> True (stepped), False (refused:
+ * a discard) or None (do_step's body raised; the slave's next do_step, called by pythonfmu's
+ * fmi2DoStep, raises that exception), which the launcher's fmi2DoStep calls in place of
+ * pythonfmu's (launcher.c, step_in_process).
+ *
  * The block's addresses are 64-bit integers, so that its mirror in Python (ctypes) is plain.
  */
 #define RNFC_BOUNDARY_KEY "rnfc_launcher_boundary"
 #define RNFC_BOUNDARY_OFFER 1
 #define RNFC_BOUNDARY_MAGIC 0x524e4642u /* "RNFB" */
-#define RNFC_BOUNDARY_VERSION 1u
+#define RNFC_BOUNDARY_VERSION 2u
 
 typedef struct {
     uint32_t magic, version; /* the launcher's */

@@ -1,13 +1,19 @@
 """The launcher's in-process boundary (fmu_launcher/protocol.h, RnfcBoundary): in a Python host the
-FMI 2.0 launcher keeps the Real inputs the host sets and the outputs of the last doStep, so that a
-set/step/get loop costs one call into Python per step (the doStep), and everything the host sees
-stays what it was: the same values, statuses and messages as the worker path, which is unchanged
-(its cache is the reference for every sequence of calls here).
+FMI 2.0 launcher keeps the Real inputs the host sets and the outputs of the last doStep, and takes
+the step itself, so that a set/step/get loop costs one call into Python per step (the slave's
+`_launcher_do_step`, not pythonfmu's wrapper), and everything the host sees stays what it was: the
+same values, statuses and messages as the worker path, which is unchanged (its cache is the
+reference for every sequence of calls here), and as pythonfmu's own path (a slave that declines the
+boundary) for a refused and a failed step.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
 import sys
+import textwrap
 import threading
 from collections import Counter
 
@@ -21,6 +27,8 @@ pytestmark = pytest.mark.fmu
 
 #: the outputs a step computes (the last ones are computed when read, in both adapters)
 PLANT_STEPPED = PLANT_OUTPUTS[:4]
+#: the slave's method the launcher's fmi2DoStep calls (pythonfmu's wrapper calls `do_step`)
+STEP = "_launcher_do_step"
 CONTROLLER_STEPPED = CONTROLLER_OUTPUTS[:10]
 STATE_INPUTS = ("q1", "dq1", "q2", "dq2")
 
@@ -46,7 +54,7 @@ def python_calls():
         faces = _bundle_faces()
         assert faces, "no FMU bundle is imported in this process"
         methods = {getattr(face, method).__code__: method
-                   for face in faces for method in ("get_real", "set_real", "do_step")}
+                   for face in faces for method in ("get_real", "set_real", "do_step", STEP)}
 
         def profile(frame, event, arg):
             if event == "call" and frame.f_code in methods:
@@ -83,7 +91,7 @@ def test_a_step_costs_one_python_call_per_fmu(extracted, python_calls):
     for k in range(steps):
         _step_plant(plant, k)
         _step_controller(controller, k)
-    assert counts == {("PendulumPlant", "do_step"): steps, ("RNFCController", "do_step"): steps}, counts
+    assert counts == {("PendulumPlant", STEP): steps, ("RNFCController", STEP): steps}, counts
     # what a step does not compute is still read through the wrapper, with the right value
     energy = plant.get(["energy"])[0]
     assert counts[("PendulumPlant", "get_real")] == 1 and math.isfinite(energy)
@@ -104,8 +112,8 @@ def test_the_masters_run_costs_no_python_get_or_set_per_step(built_fmus, python_
         counts.clear()
         result = cosim.simulate(system.replace(stop_time=stop_time, output_interval=stop_time))
         assert result.completed, result.error
-        calls[stop_time] = {key: value for key, value in counts.items() if key[1] != "do_step"}
-        assert counts[("PendulumPlant", "do_step")] == round(stop_time / 5e-4)
+        calls[stop_time] = {key: value for key, value in counts.items() if key[1] != STEP}
+        assert counts[("PendulumPlant", STEP)] == round(stop_time / 5e-4)
     assert calls[0.05] == calls[0.1], calls  # none of them per step
 
 
@@ -204,7 +212,8 @@ def test_every_call_sees_what_the_worker_path_sees(extracted, monkeypatch, pytho
     expected = script(worker)
     got = script(in_process)
     assert _same(got, expected)
-    assert counts[(model, "do_step")] > 0, "the in-process instance did not run in this process"
+    assert counts[(model, STEP)] > 0, "the in-process instance did not run in this process"
+    assert counts[(model, "do_step")] == 0, "a step took pythonfmu's wrapper"
     # the worker's messages (the refused step) reach the host in the same words
     assert [m for m in in_process.messages if m[0] > 0] == [m for m in worker.messages if m[0] > 0]
     assert any("not finite" in text for _, text in in_process.messages)
@@ -243,7 +252,7 @@ def test_instances_of_the_same_and_of_different_kinds_keep_their_own_values(extr
         rows[1].append(_step_plant(plants[1], k + 1))
     for got, want in zip(rows, expected):
         np.testing.assert_array_equal(np.array(got), want)
-    assert set(key[1] for key in counts) == {"do_step"}, counts
+    assert set(key[1] for key in counts) == {STEP}, counts
 
 
 def _in_thread(function, *args):
@@ -275,7 +284,7 @@ def test_an_instance_steps_from_another_thread_and_is_made_in_one(extracted, pyt
     stepped_here = np.array([_step_plant(made_there, k) for k in range(steps)])
     np.testing.assert_array_equal(stepped_there, expected)
     np.testing.assert_array_equal(stepped_here, expected)
-    assert counts == {("PendulumPlant", "do_step"): 2 * steps}, counts
+    assert counts == {("PendulumPlant", STEP): 2 * steps}, counts
 
 
 
@@ -293,4 +302,141 @@ def test_a_reset_instance_steps_as_a_new_one_through_the_boundary(extracted, pyt
     counts = python_calls()
     again = np.array([_step_plant(plant, k) for k in range(steps)])
     np.testing.assert_array_equal(again, expected)
-    assert counts == {("PendulumPlant", "do_step"): steps}, counts  # the new slave has the boundary
+    assert counts == {("PendulumPlant", STEP): steps}, counts  # the new slave has the boundary
+
+
+# --------------------------------------------------------------------------- the launcher's step against pythonfmu's
+_TWO_PATHS = textwrap.dedent(r"""
+    import json, sys
+    from fmpy import read_model_description
+    from fmpy.fmi1 import FMICallException
+    from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+    import fmpy
+    directory, case = sys.argv[1], sys.argv[2]
+    description = read_model_description(directory)
+    vr = {v.name: v.valueReference for v in description.modelVariables}
+    calls = {"do_step": 0, "_launcher_do_step": 0}
+
+    def profile(frame, event, arg):
+        if event == "call" and frame.f_code.co_name in calls and "self" in frame.f_locals:
+            calls[frame.f_code.co_name] += 1
+
+    def run(name):
+        messages = []
+
+        def logger(component, instance, status, category, message):
+            messages.append([status, category.decode(), message.decode()])
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
+        slave = FMU2Slave(guid=description.guid, unzipDirectory=directory, modelIdentifier="PendulumPlant",
+                          instanceName=name)
+        slave.instantiate(callbacks=callbacks, loggingOn=True)
+        slave.setupExperiment(startTime=0.25)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        seen = {"before": slave.getRealStatus(2), "steps": []}
+        for k in range(6):
+            u2 = float("nan") if case == "discard" and k == 3 else 0.1 * k
+            slave.setReal([vr["u1"], vr["u2"]], [0.5, u2])
+            try:
+                slave.doStep(0.25 + 0.01 * k, 0.01)
+                status = 0
+            except FMICallException as failure:
+                status = failure.status
+            seen["steps"].append([status, slave.getReal([vr["q1"], vr["dq2"]]) if status < 3 else None])
+            if status >= 3:
+                break
+            seen["steps"][-1] += [slave.getBooleanStatus(3), slave.getRealStatus(2)]
+        inquiries = []
+        for call in (lambda: slave.getRealStatus(0), lambda: slave.getBooleanStatus(0)):
+            try:
+                call()
+                inquiries.append(0)
+            except FMICallException as failure:
+                inquiries.append(failure.status)
+        seen["inquiries"] = inquiries if status < 3 else None
+        if status < 3:
+            slave.terminate()
+        slave.freeInstance()
+        seen["messages"] = messages
+        return seen
+
+    sys.setprofile(profile)
+    seen = {"boundary": run("p")}  # also imports the bundle: its classes can be patched below
+    stepped = dict(calls)
+    faces = [m for n, m in sys.modules.items() if n.endswith(".fmi_base") and hasattr(m, "ProjectSlave")]
+    plants = [m for n, m in sys.modules.items() if n.endswith(".pendulum_plant")]
+    assert len(faces) == 1 and len(plants) == 1, (faces, plants)
+    faces[0].ProjectSlave._offer_self_to_launcher = lambda self: None  # pythonfmu's path from here on
+    seen["pythonfmu"] = run("p")
+    seen["calls"] = [stepped, {k: calls[k] - stepped[k] for k in calls}]
+    if case == "raise":  # five more failures: pythonfmu releases the objects that the slave compensates
+        for n in range(5):
+            faces[0].ProjectSlave._offer_self_to_launcher = faces[0].SlaveCore._offer_self_to_launcher
+            run(f"again{n}")
+        import gc
+        gc.collect()
+    print("RESULT " + json.dumps(seen))
+""")
+
+
+def _patch_plant_to_raise(directory) -> None:
+    """Make the bundled plant adapter raise at its fourth step (the test's copy of the FMU only)."""
+    from pathlib import Path
+
+    adapter = next(Path(directory, "resources").glob("*/pendulum_plant.py"))
+    adapter.write_text(adapter.read_text() + textwrap.dedent("""
+
+        def _raising_step(self, current_time, step_size, _step=PendulumPlant._do_step):
+            if current_time > self._start_time + 0.025:
+                raise RuntimeError("a model error inside the step")
+            return _step(self, current_time, step_size)
+
+
+        PendulumPlant._do_step = _raising_step
+        """))
+    for cached in Path(directory, "resources").glob("*/__pycache__/pendulum_plant.*.pyc"):
+        cached.unlink()
+
+
+@pytest.mark.parametrize("case", ["discard", "raise"])
+def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case):
+    """A refused step (a NaN input) and a step that raises, through the launcher's step and through
+    pythonfmu's (a slave that declines the boundary): the same statuses, values, status inquiries
+    and messages, in the same order. pythonfmu makes an exception fmi2Fatal; the five further
+    failures in one process check that the references it releases stay balanced."""
+    import shutil
+
+    directory = tmp_path / "plant"
+    shutil.copytree(extracted["PendulumPlant"][1], directory)
+    if case == "raise":
+        _patch_plant_to_raise(directory)
+    script = tmp_path / "two_paths.py"
+    script.write_text(_TWO_PATHS)
+    env = {k: v for k, v in os.environ.items() if k != "RNFC_FMU_OUT_OF_PROCESS"}
+    completed = subprocess.run([sys.executable, str(script), str(directory), case], capture_output=True,
+                               text=True, timeout=300, env=env)
+    assert completed.returncode == 0, completed.stderr[-4000:]
+    seen = json.loads(completed.stdout.split("RESULT ", 1)[1])
+    boundary, pythonfmu = seen["boundary"], seen["pythonfmu"]
+    # the first run stepped through the launcher only; the second through pythonfmu's wrapper only
+    stepped_here, stepped_there = seen["calls"]
+    assert stepped_here["do_step"] == (1 if case == "raise" else 0) and stepped_here["_launcher_do_step"] >= 4, seen
+    assert stepped_there["_launcher_do_step"] == 0 and stepped_there["do_step"] >= 4, seen
+    assert boundary == pythonfmu
+    assert math.isnan(boundary["before"])  # pythonfmu's answer before a step
+    statuses = [step[0] for step in boundary["steps"]]
+    texts = [m[2] for m in boundary["messages"]]
+    if case == "discard":
+        assert statuses == [0, 0, 0, 2, 0, 0]
+        assert [step[2:] for step in boundary["steps"][2:5]] == [[False, 0.28], [True, 0.28], [True, 0.30]]
+        assert any("u2" in text and "not finite" in text for text in texts), texts
+        assert boundary["inquiries"] == [2, 2]
+    else:
+        assert statuses == [0, 0, 0, 4]
+        assert any("RuntimeError: a model error inside the step" in text for text in texts), texts
+        assert any(m[0] == 4 for m in boundary["messages"]), boundary["messages"]
