@@ -4,12 +4,7 @@ The public API (:func:`simulate`, :func:`load_system`, :func:`run_to_directory`)
 generic master's, :mod:`cosim.master`; :mod:`cosim.traces` holds the reference traces and
 validation, :mod:`cosim.fmus` the FMU build, :mod:`cosim.experiments` the paper's studies.
 """
-from importlib import metadata as _metadata
-
-try:
-    __version__ = _metadata.version("rnfc-cosim")
-except _metadata.PackageNotFoundError:  # running from a source tree without installing
-    __version__ = "0+unknown"
+from ._version import __version__
 
 __all__ = ["__version__", "SystemDescription", "SimulationResult", "load_system", "simulate",
            "run_to_directory"]

@@ -347,12 +347,13 @@ def test_the_package_imports_the_master_only_when_used():
 #: modules, the FMU build and the project's own unbundled models (the FMUs run their bundled copies:
 #: cosim.fmus.build loaded fmu_src.rnfc for the FMU specs, the process pool's modules came with the
 #: lookup of shipped configs), and the SSP reader for a TOML run; and scipy.linalg (0.15-0.2 s), whose routines the paper's
-#: controller takes from their compiled modules (fmu_src/compiled_linalg.py)
+#: controller takes from their compiled modules (fmu_src/compiled_linalg.py); and importlib.metadata (30 ms), as the
+#: versions in run.json are those of the modules imported (cosim/_version.py for the project)
 _HEAVY_FOR_RUN = ("matplotlib", "dask", "distributed", "pandas", "tqdm", "cosim.sweep", "cosim.experiments",
                   "cosim.master.ssp_import",
                   "cosim.experiments.paper", "cosim.experiments.runner", "cosim.traces", "cosim.traces.validation",
                   "cosim.fmus", "cosim.fmus.build", "cosim.fmus.design_file", "fmu_src", "fmu_src.rnfc",
-                  "concurrent.futures.process", "scipy.linalg")
+                  "concurrent.futures.process", "scipy.linalg", "importlib.metadata")
 #: imported only by the FMU launcher's probe of the host today (fmu_launcher/launcher.c, python_host)
 _HEAVY_FROM_THE_LAUNCHER = ("scipy.integrate", "scipy.optimize")
 

@@ -43,6 +43,18 @@ def test_every_package_of_the_source_tree_is_listed():
     assert (ROOT / "experiments" / "designs" / "pendulum.toml").is_file()
 
 
+def test_the_version_is_written_once_and_the_installed_metadata_agrees():
+    """pyproject.toml reads the version from cosim/_version.py (cosim.__version__ needs no
+    importlib.metadata); the metadata of the install made from it says the same."""
+    from importlib import metadata
+
+    import cosim
+
+    assert "version" not in PYPROJECT["project"] and PYPROJECT["project"]["dynamic"] == ["version"]
+    assert PYPROJECT["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "cosim._version.__version__"}
+    assert metadata.version("rnfc-cosim") == cosim.__version__
+
+
 def test_the_paper_config_is_found_by_the_stated_rule(tmp_path, monkeypatch):
     from cosim.experiments import runner
     from cosim.master.errors import ConfigError

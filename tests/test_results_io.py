@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import stat
 
+import numpy as np
 import pytest
 
 from cosim.master.results import atomic_write_bytes
@@ -80,3 +81,17 @@ def test_atomic_write_and_the_result_stream_sync_the_folder_after_the_rename(tmp
     stream.sampled(0, 0.0, np.array([1.0]))
     stream.close()
     assert [kind for kind, _ in synced] == ["file", "rename", "folder"] and synced[-1][1] == folder
+
+
+def test_run_json_records_the_versions_of_the_modules_that_ran():
+    """The imported module's own ``__version__`` (no importlib.metadata, 30 ms of every run's
+    start-up); the installed distribution's when the module is not imported; None when neither is."""
+    from importlib import metadata
+
+    import cosim
+    from cosim.master import results
+
+    assert results._version("numpy", "numpy") == np.__version__
+    assert results._version("rnfc-cosim", "cosim") == cosim.__version__
+    assert results._version("rnfc-cosim", "not_imported_module_xyz") == metadata.version("rnfc-cosim")
+    assert results._version("no-such-distribution-xyz", "not_imported_module_xyz") is None

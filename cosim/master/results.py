@@ -20,7 +20,6 @@ import platform
 import sys
 import threading
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -368,9 +367,17 @@ class ResultStream(Observer):
         self.partial_path.unlink(missing_ok=True)
 
 
-def _version(package: str) -> str | None:
+def _version(distribution: str, module: str) -> str | None:
+    """The version of `module` as this process runs it (its ``__version__``, when imported), else
+    the installed `distribution`'s (``importlib.metadata``, imported only then: its import alone
+    costs a run about 30 ms). For pythonfmu that is the copy an FMU bundles, when one runs here."""
+    version = getattr(sys.modules.get(module), "__version__", None)
+    if isinstance(version, str):
+        return version
+    from importlib import metadata
+
     try:
-        return metadata.version(package)
+        return metadata.version(distribution)
     except metadata.PackageNotFoundError:
         return None
 
@@ -433,8 +440,8 @@ def manifest(result: SimulationResult, *, command: Sequence[str] | None = None,
         "columns": columns,
         "files": files or {},
         "tools": {
-            "rnfc-cosim": _version("rnfc-cosim"), "fmpy": _version("fmpy"),
-            "pythonfmu": _version("pythonfmu"), "numpy": _version("numpy"),
+            "rnfc-cosim": _version("rnfc-cosim", "cosim"), "fmpy": _version("fmpy", "fmpy"),
+            "pythonfmu": _version("pythonfmu", "pythonfmu"), "numpy": _version("numpy", "numpy"),
             "python": platform.python_version(),
         },
         "platform": {"system": platform.platform(), "machine": platform.machine(),
