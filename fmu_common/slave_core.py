@@ -399,6 +399,19 @@ class SlaveCore:
         boundary.attached = 1
         return True
 
+    def _launcher_fill_outputs(self) -> bool:
+        """The launcher's get of outputs (launcher.c, outputs_from_slave) found some of the last step's
+        outputs not computed yet (computed when first read): fill them, as `_get_reals` does. False
+        when that fails: the get then takes pythonfmu's path, which reports why."""
+        try:
+            outputs = self._outputs
+            if outputs is None:
+                return False
+            self._fill_derived_outputs(outputs)
+            return True
+        except Exception:
+            return False
+
     def _launcher_input_attribute(self, vr: int) -> str:
         """The attribute the Real input `vr` is stored as (set_real's per-step path)."""
         return self._input_attributes[vr]
@@ -601,6 +614,11 @@ class SlaveCore:
                 except KeyError:
                     pass  # not only outputs: the general path below
                 else:
+                    if None not in values:
+                        return values
+                    # outputs computed when first read: filled as their getters fill them, all at once
+                    self._fill_derived_outputs(outputs)
+                    values = [outputs[index[vr]] for vr in vrs]
                     if None not in values:
                         return values
             getters = self._real_getters

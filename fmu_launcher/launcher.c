@@ -1145,8 +1145,10 @@ done:
  * API, by the rules of the slave's own per-step paths (fmu_common/slave_core.py, `_get_reals` and
  * `_set_reals`; fmu_common/fmi_base.py, `do_step`):
  *
- * - fmi2GetReal of outputs only: `_outputs[slot]` of each, when `_outputs` is a list and none of
- *   them is None (not computed yet): what get_real returns then. Otherwise the call is forwarded.
+ * - fmi2GetReal of outputs only: `_outputs[slot]` of each, when `_outputs` is a list: what get_real
+ *   returns then. Those that are None, computed when first read, are filled first by the slave's
+ *   `_launcher_fill_outputs`, as get_real fills them. Otherwise (and when the fill fails) the call is
+ *   forwarded.
  * - The buffered inputs, right before doStep: each stored as its attribute (a float), as set_real
  *   stores them, when all are finite and the slave holds no non-finite input (`_nonfinite_inputs`
  *   empty). Otherwise, and before every other forwarded call, they go through pythonfmu's
@@ -1193,6 +1195,7 @@ static struct {
     void *none;                                                     /* Py_None */
     void *outputs_name, *nonfinite_name; /* interned "_outputs", "_nonfinite_inputs" */
     void *step_name, *log_queue_name;    /* interned "_launcher_do_step", "log_queue" */
+    void *fill_name;                     /* interned "_launcher_fill_outputs" */
     int resolved; /* 1: all found; -1: some missing (the boundary is not used) */
 } py;
 
@@ -1237,8 +1240,9 @@ static __attribute__((unused)) int python_api(void) {
             py.nonfinite_name = py.intern("_nonfinite_inputs");
             py.step_name = py.intern("_launcher_do_step");
             py.log_queue_name = py.intern("log_queue");
+            py.fill_name = py.intern("_launcher_fill_outputs");
             if (py.outputs_name == NULL || py.nonfinite_name == NULL || py.step_name == NULL ||
-                py.log_queue_name == NULL) {
+                py.log_queue_name == NULL || py.fill_name == NULL) {
                 py.err_clear();
                 found = 0;
             }
@@ -1504,28 +1508,46 @@ static fmi2Status before_forward(Instance *instance) {
     return instance->boundary != NULL ? deliver_inputs(instance) : fmi2OK;
 }
 
-/* MODE_FORWARD: get_real's per-step path: 1 when all of `vr` are outputs the slave has computed */
+/* with the GIL held: `_outputs[slot]` of each of `vr` into `value`; 1 when all are floats, 0 when one is
+   None (computed when first read), -1 otherwise (`_outputs` is no list: none computed yet) */
+static int read_outputs(const Instance *instance, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    void *outputs = py.get_attr(instance->slave, py.outputs_name);
+    if (outputs == NULL) return -1;
+    int read = 1;
+    for (size_t i = 0; read == 1 && i < nvr; ++i) {
+        void *item = py.list_get_item(outputs, (ssize_t)instance->output_slot[vr[i]]); /* not a list: NULL */
+        if (item == py.none) read = 0;
+        else if (item == NULL) read = -1;
+        else {
+            double v = py.float_as_double(item);
+            if (v == -1.0 && py.err_occurred() != NULL) read = -1;
+            else value[i] = v;
+        }
+    }
+    py.decref(outputs);
+    return read;
+}
+
+/* MODE_FORWARD: get_real's per-step path: 1 when all of `vr` are outputs the slave has computed, or
+   computes when first read (`_launcher_fill_outputs`, as get_real fills them) */
 static int outputs_from_slave(const Instance *instance, const fmi2ValueReference vr[], size_t nvr,
                               fmi2Real value[]) {
     if (nvr > 0 && (vr == NULL || value == NULL)) return 0;
     for (size_t i = 0; i < nvr; ++i)
         if (vr[i] >= instance->vr_count || instance->vr_kind[vr[i]] != RNFC_VR_REAL_OUTPUT) return 0;
     int gil = py.gil_ensure();
-    int served = 0;
-    void *outputs = py.get_attr(instance->slave, py.outputs_name);
-    if (outputs != NULL) {
-        served = 1;
-        for (size_t i = 0; served && i < nvr; ++i) {
-            void *item = py.list_get_item(outputs, (ssize_t)instance->output_slot[vr[i]]); /* not a list: NULL */
-            double v = item != NULL ? py.float_as_double(item) : -1.0; /* None: an error */
-            if (item == NULL || (v == -1.0 && py.err_occurred() != NULL)) served = 0;
-            else value[i] = v;
+    int read = read_outputs(instance, vr, nvr, value);
+    if (read == 0) {
+        void *arguments[1] = {instance->slave};
+        void *filled = py.vectorcall_method(py.fill_name, arguments, 1, NULL);
+        if (filled != NULL) {
+            if (py.is_true(filled) == 1) read = read_outputs(instance, vr, nvr, value);
+            py.decref(filled);
         }
-        py.decref(outputs);
     }
-    if (!served) py.err_clear();
+    if (read != 1) py.err_clear();
     py.gil_release(gil);
-    return served;
+    return read == 1;
 }
 
 /* ------------------------------------------------------------------ instance plumbing */

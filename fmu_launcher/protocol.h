@@ -73,7 +73,9 @@ enum rnfc_vr_kind {
  * Version 2: the attached slave also has _launcher_do_step(t, h) -> True (stepped), False (refused:
  * a discard) or None (do_step's body raised; the slave's next do_step, called by pythonfmu's
  * fmi2DoStep, raises that exception), which the launcher's fmi2DoStep calls in place of
- * pythonfmu's (launcher.c, step_in_process).
+ * pythonfmu's (launcher.c, step_in_process); and _launcher_fill_outputs() -> bool, which computes
+ * the outputs of the last step that are computed when first read (None in `_outputs`), for the
+ * launcher's fmi2GetReal (launcher.c, outputs_from_slave).
  *
  * The block's addresses are 64-bit integers, so that its mirror in Python (ctypes) is plain.
  */

@@ -29,6 +29,8 @@ pytestmark = pytest.mark.fmu
 PLANT_STEPPED = PLANT_OUTPUTS[:4]
 #: the slave's method the launcher's fmi2DoStep calls (pythonfmu's wrapper calls `do_step`)
 STEP = "_launcher_do_step"
+#: the slave's method the launcher's fmi2GetReal calls for outputs computed when first read
+FILL = "_launcher_fill_outputs"
 CONTROLLER_STEPPED = CONTROLLER_OUTPUTS[:10]
 STATE_INPUTS = ("q1", "dq1", "q2", "dq2")
 
@@ -54,7 +56,7 @@ def python_calls():
         faces = _bundle_faces()
         assert faces, "no FMU bundle is imported in this process"
         methods = {getattr(face, method).__code__: method
-                   for face in faces for method in ("get_real", "set_real", "do_step", STEP)}
+                   for face in faces for method in ("get_real", "set_real", "do_step", STEP, FILL)}
 
         def profile(frame, event, arg):
             if event == "call" and frame.f_code in methods:
@@ -92,9 +94,11 @@ def test_a_step_costs_one_python_call_per_fmu(extracted, python_calls):
         _step_plant(plant, k)
         _step_controller(controller, k)
     assert counts == {("PendulumPlant", STEP): steps, ("RNFCController", STEP): steps}, counts
-    # what a step does not compute is still read through the wrapper, with the right value
+    # what a step does not compute is computed when first read, by the slave, for the launcher's get
     energy = plant.get(["energy"])[0]
-    assert counts[("PendulumPlant", "get_real")] == 1 and math.isfinite(energy)
+    assert counts[("PendulumPlant", FILL)] == 1 and counts[("PendulumPlant", "get_real")] == 0
+    assert math.isfinite(energy) and plant.get(["energy"])[0] == energy
+    assert counts[("PendulumPlant", FILL)] == 1  # filled once: the second read is served as it stands
 
 
 def test_the_masters_run_costs_no_python_get_or_set_per_step(built_fmus, python_calls):
@@ -347,7 +351,13 @@ _TWO_PATHS = textwrap.dedent(r"""
                 status = 0
             except FMICallException as failure:
                 status = failure.status
-            seen["steps"].append([status, slave.getReal([vr["q1"], vr["dq2"]]) if status < 3 else None])
+            read = [vr["q1"], vr["dq2"]] + ([vr["energy"]] if case == "fill" else [])
+            if status < 3:
+                try:
+                    values = slave.getReal(read)
+                except FMICallException as failure:
+                    status, values = failure.status, None
+            seen["steps"].append([status, values if status < 3 else None])
             if status >= 3:
                 break
             seen["steps"][-1] += [slave.getBooleanStatus(3), slave.getRealStatus(2)]
@@ -374,7 +384,7 @@ _TWO_PATHS = textwrap.dedent(r"""
     faces[0].ProjectSlave._offer_self_to_launcher = lambda self: None  # pythonfmu's path from here on
     seen["pythonfmu"] = run("p")
     seen["calls"] = [stepped, {k: calls[k] - stepped[k] for k in calls}]
-    if case == "raise":  # five more failures: pythonfmu releases the objects that the slave compensates
+    if case in ("raise", "fill"):  # five more failures: pythonfmu releases the objects that the slave compensates
         for n in range(5):
             faces[0].ProjectSlave._offer_self_to_launcher = faces[0].SlaveCore._offer_self_to_launcher
             run(f"again{n}")
@@ -384,12 +394,8 @@ _TWO_PATHS = textwrap.dedent(r"""
 """)
 
 
-def _patch_plant_to_raise(directory) -> None:
-    """Make the bundled plant adapter raise at its fourth step (the test's copy of the FMU only)."""
-    from pathlib import Path
-
-    adapter = next(Path(directory, "resources").glob("*/pendulum_plant.py"))
-    adapter.write_text(adapter.read_text() + textwrap.dedent("""
+_RAISING = {
+    "raise": """
 
         def _raising_step(self, current_time, step_size, _step=PendulumPlant._do_step):
             if current_time > self._start_time + 0.025:
@@ -398,23 +404,44 @@ def _patch_plant_to_raise(directory) -> None:
 
 
         PendulumPlant._do_step = _raising_step
-        """))
+        """,
+    "fill": """
+
+        def _raising_energy(self, outputs, _fill=PendulumPlant._fill_derived_outputs):
+            if self._time > self._start_time + 0.025:
+                raise RuntimeError("a model error computing the energy")
+            return _fill(self, outputs)
+
+
+        PendulumPlant._fill_derived_outputs = _raising_energy
+        """,
+}
+
+
+def _patch_plant_to_raise(directory, case: str) -> None:
+    """Make the bundled plant adapter raise at its fourth step, in the step or in the energy computed
+    when read (the test's copy of the FMU only)."""
+    from pathlib import Path
+
+    adapter = next(Path(directory, "resources").glob("*/pendulum_plant.py"))
+    adapter.write_text(adapter.read_text() + textwrap.dedent(_RAISING[case]))
     for cached in Path(directory, "resources").glob("*/__pycache__/pendulum_plant.*.pyc"):
         cached.unlink()
 
 
-@pytest.mark.parametrize("case", ["discard", "raise"])
+@pytest.mark.parametrize("case", ["discard", "raise", "fill"])
 def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case):
-    """A refused step (a NaN input) and a step that raises, through the launcher's step and through
-    pythonfmu's (a slave that declines the boundary): the same statuses, values, status inquiries
-    and messages, in the same order. pythonfmu makes an exception fmi2Fatal; the five further
-    failures in one process check that the references it releases stay balanced."""
+    """A refused step (a NaN input), a step that raises and an output computed when read that raises,
+    through the launcher's step and get and through pythonfmu's (a slave that declines the
+    boundary): the same statuses, values, status inquiries and messages, in the same order.
+    pythonfmu makes an exception fmi2Fatal; the five further failures in one process check that the
+    references it releases stay balanced."""
     import shutil
 
     directory = tmp_path / "plant"
     shutil.copytree(extracted["PendulumPlant"][1], directory)
-    if case == "raise":
-        _patch_plant_to_raise(directory)
+    if case != "discard":
+        _patch_plant_to_raise(directory, case)
     script = tmp_path / "two_paths.py"
     script.write_text(_TWO_PATHS)
     env = {k: v for k, v in os.environ.items() if k != "RNFC_FMU_OUT_OF_PROCESS"}
@@ -438,5 +465,6 @@ def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case)
         assert boundary["inquiries"] == [2, 2]
     else:
         assert statuses == [0, 0, 0, 4]
-        assert any("RuntimeError: a model error inside the step" in text for text in texts), texts
+        what = "inside the step" if case == "raise" else "computing the energy"
+        assert any(f"RuntimeError: a model error {what}" in text for text in texts), texts
         assert any(m[0] == 4 for m in boundary["messages"]), boundary["messages"]
