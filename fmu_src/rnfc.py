@@ -1485,8 +1485,10 @@ class RNFCController:
         if x is not None:
             g_flat = self._w_flat @ self.basis.evaluate(np.asarray(x, dtype=float))
         elif self._last_x is not None:
-            # the degrees at the last stepped x, kept by advance()
-            g_flat = (self._w_flat @ self._last_xi) * self._last_scale
+            # the degrees at the last stepped x, kept by advance(); np.dot and the product in place
+            # give the bits of (W @ xi) * scale with fewer numpy calls (read at every recorded row)
+            g_flat = np.dot(self._w_flat, self._last_xi)
+            g_flat *= self._last_scale
         else:
             g_flat = self._w_flat @ self.basis.evaluate(np.zeros(self.n))
         m = self.m
