@@ -369,8 +369,10 @@ _TWO_PATHS = textwrap.dedent(r"""
             except FMICallException as failure:
                 inquiries.append(failure.status)
         seen["inquiries"] = inquiries if status < 3 else None
-        if status < 3:
+        if status < 3:  # pythonfmu keeps both answers across a reset (a new slave object, one wrapper)
             slave.terminate()
+            slave.reset()
+            seen["after_reset"] = [slave.getBooleanStatus(3), slave.getRealStatus(2)]
         slave.freeInstance()
         seen["messages"] = messages
         return seen
@@ -463,6 +465,7 @@ def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case)
         assert [step[2:] for step in boundary["steps"][2:5]] == [[False, 0.28], [True, 0.28], [True, 0.30]]
         assert any("u2" in text and "not finite" in text for text in texts), texts
         assert boundary["inquiries"] == [2, 2]
+        assert boundary["after_reset"] == [True, pytest.approx(0.31, abs=1e-15)]  # the last step's end
     else:
         assert statuses == [0, 0, 0, 4]
         what = "inside the step" if case == "raise" else "computing the energy"

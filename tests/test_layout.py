@@ -16,11 +16,12 @@ def test_importing_the_master_alone_loads_no_other_project_module():
         "print(json.dumps(sorted(sys.modules)))\n"
     )
     # cosim/__init__.py re-exports the master's API, so importing cosim.master loads the
-    # package cosim itself; nothing else of cosim nor any other project package may follow
+    # package cosim itself (and its version, cosim/_version.py); nothing else of cosim nor any
+    # other project package may follow
     loaded = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                                        text=True).stdout)
     foreign = [name for name in loaded
-               if (name.startswith("cosim.") and not name.startswith("cosim.master"))
+               if (name.startswith("cosim.") and not name.startswith("cosim.master") and name != "cosim._version")
                or name.split(".")[0] in PROJECT_PACKAGES]
     assert foreign == [], foreign
     assert "cosim.master.execution" in loaded
