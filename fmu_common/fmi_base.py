@@ -136,7 +136,7 @@ class ProjectSlave(Fmi2Slave):
     def _launcher_do_step(self, current_time: float, step_size: float) -> bool | None:
         """The step, called by the launcher's fmi2DoStep in a Python host (launcher.c, step_in_process).
 
-        `do_step`'s body: True or False as it returns them. When the body raises, the exception is
+        `do_step`'s body, its result as a bool (pythonfmu's truth test). When the body raises, the exception is
         kept and None returned; the launcher then calls pythonfmu's fmi2DoStep, whose `do_step`
         raises it, so that the failure takes pythonfmu's own path (its fmi2Fatal and message, and
         the release of its references that `_boundary_failure` balances).
@@ -144,7 +144,8 @@ class ProjectSlave(Fmi2Slave):
         try:
             if not self._initialized:
                 self._raise_logged("fmi2DoStep called before exitInitializationMode")
-            return self._do_step(float(current_time), float(step_size))
+            # a bool in any case: None means that the step failed (pythonfmu reads a step's None as False)
+            return bool(self._do_step(float(current_time), float(step_size)))
         except BaseException as exc:
             self._step_failure = exc
             return None

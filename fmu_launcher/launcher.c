@@ -1463,7 +1463,8 @@ static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fm
             return delivered;
         }
     }
-    /* 1: stepped; 0: refused (a discard); -1: the step failed (the slave keeps why); -2: no call */
+    /* 1: stepped; 0: refused (a discard); -1: the step failed (the slave keeps why); -2: no call was
+       made (no memory for two floats); -3: the call failed outside the step's own handling */
     int outcome = -2, queued = 0;
     void *time = py.float_from_double(t);
     void *size = time != NULL ? py.float_from_double(h) : NULL;
@@ -1473,6 +1474,8 @@ static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fm
         if (result != NULL) {
             outcome = result == py.none ? -1 : py.is_true(result) != 0; /* as pythonfmu: an error is true */
             py.decref(result);
+        } else {
+            outcome = -3;
         }
     }
     if (time != NULL) py.decref(time);
@@ -1486,8 +1489,13 @@ static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fm
     }
     if (py.err_occurred() != NULL) py.err_clear();
     py.gil_release(gil);
-    if (outcome < 0) /* -2: the call itself failed before the step (no memory for two floats) */
+    if (outcome == -1 || outcome == -2) /* pythonfmu reports the failure, or takes the step itself */
         return inner.fmi2DoStep(instance->inner, t, h, no_set_prior);
+    if (outcome == -3) { /* not handed on: the step may have run */
+        logf_(instance, fmi2Fatal, "fmi2DoStep: the slave's _launcher_do_step raised (the step's own failures "
+                                   "are caught inside it): the instance cannot go on");
+        return fmi2Fatal;
+    }
     if (queued) {
         fmi2ValueReference no_reference[1] = {0};
         fmi2Real no_value[1] = {0.0};

@@ -471,3 +471,30 @@ def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case)
         what = "inside the step" if case == "raise" else "computing the energy"
         assert any(f"RuntimeError: a model error {what}" in text for text in texts), texts
         assert any(m[0] == 4 for m in boundary["messages"]), boundary["messages"]
+
+
+def test_the_launchers_step_method_keeps_a_failure_for_pythonfmus_do_step():
+    """`_launcher_do_step` (source tree, no FMI binary): a bool for a step that returned, whatever it
+    returned (None is a refused step, as pythonfmu reads it); None for a step that raised, whose
+    exception the next `do_step` raises, once (the FMI boundary turns it into FMUCallFailed)."""
+    from plant_fmu.pendulum_plant import PendulumPlant
+
+    plant = PendulumPlant(instance_name="plant", resources=None)
+    plant.setup_experiment(0.0)
+    plant.enter_initialization_mode()
+    plant.exit_initialization_mode()
+    assert plant._launcher_do_step(0.0, 0.01) is True
+    plant._do_step = lambda t, h: None
+    assert plant._launcher_do_step(0.01, 0.01) is False
+
+    def failing(t, h):
+        raise RuntimeError("a model error")
+
+    plant._do_step = failing
+    assert plant._launcher_do_step(0.01, 0.01) is None
+    assert isinstance(plant._step_failure, RuntimeError)
+    plant._do_step = lambda t, h: True
+    with pytest.raises(Exception, match="fmi2DoStep failed: a model error"):
+        plant.do_step(0.01, 0.01)
+    assert plant._step_failure is None
+    assert plant.do_step(0.01, 0.01) is True  # raised once: the next step is the model's own
