@@ -308,13 +308,15 @@ def test_ctrl_c_on_the_command_line(fmus, tmp_path):
 
 _CTRL_C_WHILE_EXITING = """
 import atexit, os, signal, sys, threading, time
+from cosim.master import interrupts
 
 
-def ctrl_c_while_exiting():   # registered first, so it runs last: after the master's clean-up
+def ctrl_c_while_exiting():   # runs after the master's clean-up, before the entry point's last handler
     os.kill(os.getpid(), signal.SIGINT)
     time.sleep(0.3)
 
 
+interrupts.hold_until_exit()  # what main() does first: its atexit handler runs last
 atexit.register(ctrl_c_while_exiting)
 config, out, first_after = sys.argv[1], sys.argv[2], float(sys.argv[3])
 sys.argv = ["rnfc-cosim", "run", config, "--out", out]
@@ -358,6 +360,31 @@ def test_two_ctrl_c_in_a_row_on_the_command_line(fmus, tmp_path):
     assert process.returncode == 1, err
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
+
+
+_SIGNALS_WHILE_FINALIZING = """
+import atexit, os, subprocess, sys
+from cosim.master import interrupts
+interrupts.hold_until_exit()              # as the command line's entry point does, first
+import numpy, fmpy                        # modules for the interpreter to tear down
+interrupts.defer_until_exit()             # as it does once the command has ended
+# runs first of the atexit handlers: a child sends SIGINT every millisecond, 500 times at most (an
+# exited process stays a zombie, which kill still reaches, until the test reaps it)
+atexit.register(lambda: subprocess.Popen(
+    ["/bin/sh", "-c", f"for i in $(seq 500); do kill -INT {os.getpid()} || exit 0; sleep 0.001; done"],
+    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+print("exiting", flush=True)
+"""
+
+
+def test_signals_in_the_last_milliseconds_of_the_exit_are_ignored(tmp_path):
+    """After the atexit handlers the interpreter resets every Python signal handler to the default
+    action, so a Ctrl-C there ended the command by the signal (exit -2; a CI run of
+    test_two_ctrl_c_in_a_row_on_the_command_line hit it). The last atexit handler ignores them."""
+    child = subprocess.run([sys.executable, "-c", _SIGNALS_WHILE_FINALIZING], capture_output=True, text=True,
+                           timeout=60, cwd=tmp_path, preexec_fn=default_signals)
+    assert child.returncode == 0, (child.returncode, child.stderr[-2000:])
+    assert child.stdout.strip() == "exiting"
 
 
 _INTERRUPT_THEN_RUN_AGAIN = """

@@ -8,6 +8,7 @@ command line keeps ignoring them until its process is gone (:func:`hold_until_ex
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import signal
@@ -80,7 +81,23 @@ def hold_until_exit() -> None:
     further ones on stderr and ignores them, instead of the default.  Not for a library's callers
     (a script, a notebook, the tests): only the command line's entry point calls this.
     """
+    if not _hold_until_exit[0]:
+        # registered first, so it runs last of the atexit handlers (see _ignore_while_finalizing)
+        atexit.register(_ignore_while_finalizing)
     _hold_until_exit[0] = True
+
+
+def _ignore_while_finalizing() -> None:
+    """The last atexit handler: the signals that are only noted now are ignored.
+
+    After the atexit handlers the interpreter resets every signal with a Python handler to the
+    operating system's default (CPython's signal finalisation), so a signal in the last
+    milliseconds of the exit would end the process by the signal after all (exit status -2 for
+    a second Ctrl-C that came 20 ms after the first, measured). Ignored signals stay ignored.
+    """
+    for number in EXIT_SIGNALS:
+        if signal.getsignal(number) is _note_while_exiting:
+            signal.signal(number, signal.SIG_IGN)
 
 
 def defer_until_exit(signals: Sequence[int] = EXIT_SIGNALS) -> None:
