@@ -121,25 +121,29 @@ class ProjectSlave(Fmi2Slave):
         self._exit_initialization()
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        """False (fmi2Discard) for a refused step; the subclass's `_do_step` decides."""
+        """False (fmi2Discard) for a refused step; the subclass's `_do_step` decides.
+
+        The step itself is `_launcher_do_step`'s, which the launcher calls directly in a Python host;
+        here, a failure it kept (from that call or from this one's) is raised for pythonfmu's wrapper.
+        """
         try:  # the FMI boundary of `_fmi_boundary`, inline (once per step)
-            failure = self._step_failure
-            if failure is not None:  # the launcher's step failed: pythonfmu reports it (`_launcher_do_step`)
-                self._step_failure = None
-                raise failure
-            if not self._initialized:
-                self._raise_logged("fmi2DoStep called before exitInitializationMode")
-            return self._do_step(float(current_time), float(step_size))
+            if self._step_failure is None:
+                stepped = self._launcher_do_step(current_time, step_size)
+                if stepped is not None:
+                    return stepped
+            failure, self._step_failure = self._step_failure, None
+            raise failure
         except BaseException as exc:
             self._boundary_failure("fmi2DoStep", exc)
 
     def _launcher_do_step(self, current_time: float, step_size: float) -> bool | None:
-        """The step, called by the launcher's fmi2DoStep in a Python host (launcher.c, step_in_process).
+        """The step: called by the launcher's fmi2DoStep in a Python host (launcher.c, step_in_process),
+        and by `do_step` in any other.
 
-        `do_step`'s body, its result as a bool (pythonfmu's truth test). When the body raises, the exception is
-        kept and None returned; the launcher then calls pythonfmu's fmi2DoStep, whose `do_step`
-        raises it, so that the failure takes pythonfmu's own path (its fmi2Fatal and message, and
-        the release of its references that `_boundary_failure` balances).
+        The subclass's `_do_step`, its result as a bool (pythonfmu's truth test). When it raises, the
+        exception is kept and None returned; the launcher then calls pythonfmu's fmi2DoStep, whose
+        `do_step` raises it, so that the failure takes pythonfmu's own path (its fmi2Fatal and
+        message, and the release of its references that `_boundary_failure` balances).
         """
         try:
             if not self._initialized:

@@ -452,10 +452,11 @@ def test_the_launchers_step_answers_as_pythonfmus_own(extracted, tmp_path, case)
     assert completed.returncode == 0, completed.stderr[-4000:]
     seen = json.loads(completed.stdout.split("RESULT ", 1)[1])
     boundary, pythonfmu = seen["boundary"], seen["pythonfmu"]
-    # the first run stepped through the launcher only; the second through pythonfmu's wrapper only
+    # the first run stepped through the launcher only; in the second every step came through pythonfmu's
+    # wrapper (`do_step`, which runs the step's body, `_launcher_do_step`, once per call)
     stepped_here, stepped_there = seen["calls"]
     assert stepped_here["do_step"] == (1 if case == "raise" else 0) and stepped_here["_launcher_do_step"] >= 4, seen
-    assert stepped_there["_launcher_do_step"] == 0 and stepped_there["do_step"] >= 4, seen
+    assert stepped_there["_launcher_do_step"] == stepped_there["do_step"] >= 4, seen
     assert boundary == pythonfmu
     assert math.isnan(boundary["before"])  # pythonfmu's answer before a step
     statuses = [step[0] for step in boundary["steps"]]
