@@ -1452,6 +1452,17 @@ static int inputs_to_slave(Instance *instance) {
     return ok; /* after a partial failure deliver_inputs sets them all again, in order */
 }
 
+/* What a step leaves for fmi2GetBooleanStatus(fmi2Terminated) and fmi2GetRealStatus(fmi2LastSuccessfulTime),
+   in both paths, as pythonfmu's wrapper answers: a discard terminates from then on, at the step's start */
+static void note_step(Instance *instance, fmi2Status status, fmi2Real t, fmi2Real h) {
+    if (status == fmi2Discard) {
+        instance->terminated = 1;
+        instance->last_successful_time = t;
+    } else if (status <= fmi2Warning) {
+        instance->last_successful_time = t + h;
+    }
+}
+
 /* MODE_FORWARD with the boundary: fmi2DoStep (see "the in-process boundary" above) */
 static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fmi2Real t, fmi2Real h,
                                                           fmi2Boolean no_set_prior) {
@@ -1501,14 +1512,10 @@ static __attribute__((unused)) fmi2Status step_in_process(Instance *instance, fm
         fmi2Real no_value[1] = {0.0};
         (void)inner.fmi2GetReal(instance->inner, no_reference, 0, no_value);
     }
+    fmi2Status status = outcome == 0 ? fmi2Discard : fmi2OK;
     instance->stepped_here = 1;
-    if (outcome == 0) {
-        instance->terminated = 1;
-        instance->last_successful_time = t;
-        return fmi2Discard;
-    }
-    instance->last_successful_time = t + h;
-    return fmi2OK;
+    note_step(instance, status, t, h);
+    return status;
 }
 
 /* MODE_FORWARD: before a call forwarded to pythonfmu */
@@ -1965,13 +1972,9 @@ API2 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, 
     put_u32(&instance->out, instance->prefetch_count);
     put(&instance->out, instance->prefetch_list, 4 * (size_t)instance->prefetch_count);
     fmi2Status status = transact(instance, "fmi2DoStep");
-    if (status == fmi2Discard && !instance->broken) {
-        /* as pythonfmu reports a refused step: the model wants to end the simulation, at the step's start */
-        instance->terminated = 1;
-        instance->last_successful_time = currentCommunicationPoint;
-    }
+    if (status <= fmi2Warning || (status == fmi2Discard && !instance->broken))
+        note_step(instance, status, currentCommunicationPoint, communicationStepSize);
     if (status <= fmi2Warning) {
-        instance->last_successful_time = currentCommunicationPoint + communicationStepSize;
         const unsigned char *data = result_data(instance, 4);
         uint32_t count = 0;
         if (data != NULL) memcpy(&count, data, 4);
@@ -2217,8 +2220,9 @@ API2 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Statu
 #define STEPPED_HERE(instance) ((instance)->mode == MODE_FORWARD && (instance)->stepped_here)
 
 API2 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    if (as_instance(c) != NULL && STEPPED_HERE(as_instance(c)) && s == fmi2LastSuccessfulTime && value != NULL) {
-        *value = as_instance(c)->last_successful_time;
+    const Instance *stepped = as_instance(c);
+    if (stepped != NULL && STEPPED_HERE(stepped) && s == fmi2LastSuccessfulTime && value != NULL) {
+        *value = stepped->last_successful_time;
         return fmi2OK;
     }
     FORWARD_IF_IN_PROCESS(fmi2GetRealStatus)(instance->inner, s, value);
@@ -2237,8 +2241,9 @@ API2 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fm
 }
 
 API2 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    if (as_instance(c) != NULL && STEPPED_HERE(as_instance(c)) && s == fmi2Terminated && value != NULL) {
-        *value = as_instance(c)->terminated ? fmi2True : fmi2False;
+    const Instance *stepped = as_instance(c);
+    if (stepped != NULL && STEPPED_HERE(stepped) && s == fmi2Terminated && value != NULL) {
+        *value = stepped->terminated ? fmi2True : fmi2False;
         return fmi2OK;
     }
     FORWARD_IF_IN_PROCESS(fmi2GetBooleanStatus)(instance->inner, s, value);
